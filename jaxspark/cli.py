@@ -802,7 +802,9 @@ def _power_and_ledgers(traj) -> dict[str, Any]:
         final = np.asarray(charge, dtype=float)
         outflow = np.asarray(outflow, dtype=float)
         residual = float(np.sum(final - initial - created + outflow))
-        scale = float(np.sum(np.abs(initial) + np.abs(created) + np.abs(outflow) + np.abs(final)))
+        # scale by the particles' total |Q| too: a signed net-charge species sums to ~0
+        scale = float(np.sum(np.abs(initial) + np.abs(created) + np.abs(outflow) + np.abs(final))
+                      + np.sum(np.abs(np.where(alive0, p["charge"][0], 0.0))))
         out["charge_ledger"] = {
             "initial_C": float(initial.sum()), "created_C": float(created.sum()),
             "outflow_C": float(outflow.sum()), "final_C": float(final.sum()),

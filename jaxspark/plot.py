@@ -113,7 +113,7 @@ def plot_particles(positions, charges, velocities=None, *, alive=None, window=No
             for (x, z), (vx, vz), c in zip(p, v, colors):
                 ax.plot([x * cm, (x + vx * tau) * cm], [z * cm, (z + vz * tau) * cm], color=c,
                         lw=0.8, zorder=2)
-            seg_note = f"\nsegment = v x {tau:.2e} s (max |v| = {vmax / cm:.2e} cm/s)"
+            seg_note = f"\nsegment = v x {tau:.2e} s (max |v| = {vmax * cm:.2e} cm/s)"
     ax.plot([0.0], [z_tip * cm], marker="^", color="k", ms=7, zorder=4, clip_on=False)
     if tip_charge is not None:
         ax.annotate(f"tip Q = {tip_charge:.3g} C", (0.0, z_tip * cm), xytext=(6, -12),

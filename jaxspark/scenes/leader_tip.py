@@ -777,8 +777,14 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
                weight: str = "charged", exact_charge: bool = True, screening: bool = True,
                softening: float = 0.0, field_kernel: str = "cubic", field_method: str = "auto",
                power_rtol: float = 0.05, velocity_rtol: float = 0.02,
-               steady_window: float = 1.0e-8) -> Scene:
-    """Leader tip in air (the paper's case): negative tip charge, derived avalanche zone, n = 46."""
+               steady_window: float = 1.0e-8, dt_max: float = 0.0) -> Scene:
+    """Leader tip in air (the paper's case): negative tip charge, derived avalanche zone, n = 46.
+
+    dt_max [s]: upper bound on the time step; 0 (default) means steady_window / 10, so the
+    steady-state test (power balance held over ``steady_window``) sees at least ten steps per
+    window. Without it no physical limiter binds for ion-speed net-charge particles and a
+    125 ns run would be a single step.
+    """
     if model not in ("net", "multi"):
         raise _err("model", model, "'net' (one net-charge species) or 'multi' (e, M+, M-)")
     physics = TipPhysics(tip_potential=float(tip_potential), tip_max_field=float(tip_max_field),
@@ -786,8 +792,11 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
                          screening=bool(screening))
     gas = Gas(number_density=physics.gas_density, temperature=300.0)
     zone = avalanche_zone(physics)
+    if dt_max < 0:
+        raise _err("dt_max", dt_max, "a time step bound >= 0 s (0: steady_window / 10)")
     solver = Solver(field_method=field_method, softening=float(softening),
-                    field_kernel=None if field_kernel in ("none", "") else field_kernel)
+                    field_kernel=None if field_kernel in ("none", "") else field_kernel,
+                    dt_max=float(dt_max) if dt_max > 0 else float(steady_window) / 10.0)
     steady = SteadyState(power_rtol=float(power_rtol), velocity_rtol=float(velocity_rtol),
                          window=float(steady_window))
     init = LeaderTipInitial(n=int(n), model=model, weight=weight, exact_charge=bool(exact_charge),
