@@ -28,7 +28,9 @@ residual).
 from __future__ import annotations
 
 import functools
+import logging
 import math
+import warnings
 from typing import Any, Callable, Iterator, NamedTuple, Optional
 
 import jax
@@ -38,9 +40,17 @@ import numpy as np
 from . import diagnostics as dg
 from .scene import LIMITERS, Scene
 from .state import State
+from .units import ELEMENTARY_CHARGE
 from .step import StepInfo, make_step
 
-__all__ = ["Result", "Chunk", "simulate", "iterate", "rollout", "init_carry", "OBSERVABLE_UNITS"]
+_log = logging.getLogger("jaxspark")
+
+
+class LedgerDriftWarning(UserWarning):
+    """A run's charge or energy ledger no longer closes to its tolerance (LEDGER_RTOL)."""
+
+
+__all__ = ["LedgerDriftWarning", "ledger_closure", "fault_message", "Result", "Chunk", "simulate", "iterate", "rollout", "init_carry", "OBSERVABLE_UNITS"]
 
 OBSERVABLE_UNITS = {
     "time": "s", "step": "", "dt": "s", "limiter": "", "limiter_counts": "", "charge": "C", "counts": "",
@@ -86,7 +96,79 @@ def init_carry(scene: Scene, state: State) -> dict:
                  block_work=z, block_joule=z, block_loss=z, block_time=z,
                  block_limiters=jnp.zeros((len(LIMITERS),), jnp.int32))
     carry["stored0"] = dg.stored_energy(scene, state)
+    carry.update(_no_fault(state))
+    carry["charge0"] = dg.total_charge(scene, state)
     return carry
+
+
+#: Relative closure beyond which :func:`iterate` warns (once per run) that a ledger drifts.
+LEDGER_RTOL = {"energy": 1e-4, "charge": 1e-9}
+
+
+def ledger_closure(scene: Scene, state: State, carry: dict, obs: Optional[dict] = None) -> dict:
+    """Relative closure of the two ledgers (host floats; None where not computable).
+
+    charge: |Q_final - Q_initial - e sum_s z_s created_s + Q_outflow| / (sum |terms| + sum|Q_k|)
+    (per species summed; C); energy: |ledger_residual| / ledger_scale of the last observable row.
+    """
+    out = {"charge": None, "energy": None}
+    if "charge0" in carry:
+        z = np.asarray(scene.charge_numbers, float)
+        q0 = np.asarray(jax.device_get(jax.lax.stop_gradient(carry["charge0"])), float)
+        q1 = np.asarray(jax.device_get(jax.lax.stop_gradient(dg.total_charge(scene, state))), float)
+        made = ELEMENTARY_CHARGE * z * np.asarray(jax.device_get(
+            jax.lax.stop_gradient(carry["chemistry_counts"])), float)
+        outq = np.asarray(jax.device_get(jax.lax.stop_gradient(carry["outflow_charge"])), float)
+        res = float(np.sum(q1 - q0 - made + outq))
+        qk = np.abs(np.asarray(jax.device_get(jax.lax.stop_gradient(
+            state.counts * jnp.asarray(scene.charge_numbers, state.counts.dtype)[state.species]
+        )), float)) * ELEMENTARY_CHARGE
+        scale = float(np.sum(np.abs(q0) + np.abs(q1) + np.abs(made) + np.abs(outq)) + qk.sum())
+        out["charge"] = abs(res) / scale if scale > 0 else 0.0
+    if obs is not None and "ledger_residual" in obs and len(obs["ledger_residual"]):
+        res = float(jax.lax.stop_gradient(obs["ledger_residual"][-1]))
+        scale = float(jax.lax.stop_gradient(obs["ledger_scale"][-1]))
+        out["energy"] = abs(res) / scale if scale > 0 else 0.0
+    return out
+
+
+#: Per-particle State fields the NaN / Inf guard checks (index = ``fault_quantity``), plus time.
+GUARDED_FIELDS = ("positions", "velocities", "counts", "temperature", "gas_temperature",
+                  "vib_energy", "h", "time")
+
+
+def _no_fault(state: State) -> dict:
+    """Guard record: ``fault_step`` = -1 until a step produces a non-finite value."""
+    return {"fault_step": jnp.asarray(-1, jnp.int32), "fault_quantity": jnp.asarray(0, jnp.int32),
+            "fault_particle": jnp.asarray(0, jnp.int32),
+            "fault_time": jnp.zeros((), state.positions.dtype)}
+
+
+def _first_fault(old: State, new: State):
+    """(any, quantity index, particle index) of the first non-finite value of ``new`` among the
+    particles alive in ``old`` (dead particles' values are never used)."""
+    n = old.positions.shape[0]
+    rows = []
+    for name in GUARDED_FIELDS[:-1]:
+        x = jnp.reshape(getattr(new, name), (n, -1))
+        rows.append(~jnp.all(jnp.isfinite(x), axis=1) & old.alive)
+    rows.append(jnp.broadcast_to(~jnp.isfinite(new.time), (n,)))
+    bad = jnp.stack(rows)                      # (Q, N)
+    per_q = jnp.any(bad, axis=1)
+    q = jnp.argmax(per_q).astype(jnp.int32)
+    k = jnp.argmax(bad[q]).astype(jnp.int32)
+    return jnp.any(per_q), q, k
+
+
+def fault_message(carry: dict) -> Optional[str]:
+    """The guard's one-line message, or None if no step produced a non-finite value."""
+    s = int(carry["fault_step"])
+    if s < 0:
+        return None
+    q = GUARDED_FIELDS[int(carry["fault_quantity"])]
+    where = "" if q == "time" else f" of particle {int(carry['fault_particle'])}"
+    return (f"non-finite {q}{where} in step {s + 1} (from t = {float(carry['fault_time']):.6g} s); "
+            f"the run stopped and keeps the state after step {s}")
 
 
 def _accumulate(carry: dict, info: StepInfo) -> dict:
@@ -150,7 +232,17 @@ def _scan_steps(scene: Scene, state, params, nbrs, carry, t_stop, step_stop, n_b
     @jax.checkpoint
     def one(state, nbrs, carry):
         new, nbrs2, info = step_fn(state, params, nbrs, t_stop)
-        run = state.step < step_stop
+        run = (state.step < step_stop) & (carry["fault_step"] < 0)
+        # NaN / Inf guard: a step that produces a non-finite value is not taken; the first such
+        # step is recorded and every later step of the run is frozen (the last good state stays)
+        bad, q, p = _first_fault(state, new)
+        bad = jax.lax.stop_gradient(bad & run)
+        carry = dict(carry)
+        carry["fault_step"] = jnp.where(bad, state.step.astype(jnp.int32), carry["fault_step"])
+        carry["fault_quantity"] = jnp.where(bad, q, carry["fault_quantity"])
+        carry["fault_particle"] = jnp.where(bad, p, carry["fault_particle"])
+        carry["fault_time"] = jnp.where(bad, jax.lax.stop_gradient(state.time), carry["fault_time"])
+        run = run & ~bad
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, state)
         info = jax.tree_util.tree_map(lambda a: jnp.where(run, a, jnp.zeros_like(a)), info)
         info = info._replace(overflow=info.overflow & run)
@@ -245,6 +337,7 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
     step_stop = jnp.asarray(np.iinfo(np.int32).max if n_steps is None else step0 + int(n_steps),
                             jnp.int32)
     fn = _compiled_chunk(scene, n_blocks, k)
+    warned = False
     while True:
         tries = 0
         while True:
@@ -258,6 +351,9 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
             from .step import reallocate_neighbors
 
             nbrs = reallocate_neighbors(scene, state, nbrs_new, new)
+            _log.info("neighbour list overflowed in the chunk from step %d: reallocated "
+                      "(capacity %s), chunk recomputed", int(state.step),
+                      getattr(nbrs, "capacity", "?"))
         nbrs = nbrs_new
         step_before = int(state.step)
         state, carry = new, carry_new
@@ -272,12 +368,29 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
             reason = "t_end"
         elif n_steps is not None and s_now >= step0 + int(n_steps):
             reason = "n_steps"
-        elif s_now == step_before:
+        fault = fault_message(carry)
+        if fault is not None:
+            # yield the last good state (the CLI writes it as a frame and checkpoint), then stop
+            dt_last = obs["dt"][-1] if len(keep) else None
+            yield Chunk(state=state, observables=obs, dt=dt_last, done=False, stop_reason=None,
+                        carry=carry)
+            raise FloatingPointError(fault)
+        if not warned:
+            try:
+                closure = ledger_closure(scene, state, carry, obs)
+            except (jax.errors.ConcretizationTypeError,
+                    jax.errors.TracerArrayConversionError):  # traced by grad: no host check
+                closure = {}
+            drift = [f"{k} ledger closes only to {v:.2e} (tolerance {LEDGER_RTOL[k]:.0e})"
+                     for k, v in closure.items() if v is not None and v > LEDGER_RTOL[k]]
+            if drift:
+                warned = True
+                warnings.warn(f"at step {s_now} (t = {t_now:.4g} s): " + "; ".join(drift),
+                              LedgerDriftWarning, stacklevel=2)
+        if reason is None and s_now == step_before:
             reason = "stalled (no step advanced)"
-        elif stop is not None:
+        elif reason is None and stop is not None:
             reason = stop(state, obs)
-        if not bool(jnp.all(jnp.isfinite(state.positions))):
-            raise FloatingPointError(f"non-finite positions at step {s_now} (t = {t_now:.4g} s)")
         dt_last = obs["dt"][-1] if len(keep) else None
         yield Chunk(state=state, observables=obs, dt=dt_last, done=reason is not None,
                     stop_reason=reason, carry=carry)

@@ -1,0 +1,101 @@
+"""The NaN / Inf guard of the rollout driver (jaxspark.run): the first step that produces a
+non-finite value is not taken, the run stops there naming step, time, particle and quantity,
+and the last good state is what the driver hands back."""
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxspark
+import jaxspark.scenes as scenes
+from jaxspark import run as jrun
+
+
+@pytest.fixture(scope="module")
+def small():
+    return scenes.get("gaussian-drift", n_per_axis=7)
+
+
+def test_first_fault_names_quantity_and_particle(small):
+    s0 = small.initial_state()
+    assert not bool(jrun._first_fault(s0, s0)[0])
+    bad = s0._replace(temperature=s0.temperature.at[5].set(jnp.nan),
+                      counts=s0.counts.at[9].set(jnp.inf))
+    any_bad, q, k = jrun._first_fault(s0, bad)
+    # counts come before temperature in GUARDED_FIELDS: the first bad quantity is reported
+    assert bool(any_bad) and jrun.GUARDED_FIELDS[int(q)] == "counts" and int(k) == 9
+    # a dead particle's values are never used, so they do not trip the guard
+    dead = s0._replace(alive=s0.alive.at[9].set(False))
+    any_bad, q, k = jrun._first_fault(dead, bad)
+    assert jrun.GUARDED_FIELDS[int(q)] == "temperature" and int(k) == 5
+
+
+def test_run_stops_at_the_first_bad_step_and_keeps_the_last_good_state(small):
+    # fixed dt: with adaptive steps an infinite mobility gives dt = 0 (CFL) and the run stalls
+    small = dataclasses.replace(small, solver=dataclasses.replace(small.solver, dt_fixed=1e-12))
+    params = small.default_params()
+    params = dict(params, log_mobility=jnp.full_like(params["log_mobility"], 800.0))  # mu = inf
+    s0 = small.initial_state()
+    start = s0._replace(step=jnp.asarray(5, s0.step.dtype))
+    chunks = []
+    with pytest.raises(FloatingPointError) as err:
+        for c in jrun.iterate(small, params, n_steps=10, state=start):
+            chunks.append(c)
+    msg = str(err.value)
+    assert "non-finite" in msg and "in step 6" in msg and "particle" in msg
+    assert "\n" not in msg
+    # the driver yielded the last good state before raising: the state the step started from
+    assert len(chunks) == 1 and not chunks[-1].done
+    good = chunks[-1].state
+    assert int(good.step) == 5
+    np.testing.assert_array_equal(np.asarray(good.positions), np.asarray(s0.positions))
+    assert np.all(np.isfinite(np.asarray(good.velocities)))
+    assert int(chunks[-1].carry["fault_step"]) == 5
+
+
+def test_healthy_run_records_no_fault(small):
+    res = []
+    for c in jrun.iterate(small, n_steps=4):
+        res.append(c)
+    assert jrun.fault_message(res[-1].carry) is None
+    assert int(res[-1].carry["fault_step"]) == -1
+    assert math.isfinite(float(res[-1].state.time)) and int(res[-1].state.step) == 4
+
+
+def test_guard_does_not_block_gradients(small):
+    """The guard's masks carry no gradient: d(final centroid)/d(log_mobility) stays finite and
+    equals the gradient of the same run (the guard never fired)."""
+    import jax
+
+    # fixed dt: the documented mode for gradients through the host-driven simulate
+    small = dataclasses.replace(small, solver=dataclasses.replace(small.solver, dt_fixed=1e-12))
+    params = small.default_params()
+
+    def centroid(lm):
+        p = dict(params, log_mobility=lm)
+        r = jaxspark.simulate(small, p, n_steps=3)
+        w = r.state.counts
+        return jnp.sum(w * r.state.positions[:, -1]) / jnp.sum(w)
+
+    g = jax.grad(centroid)(params["log_mobility"])
+    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.abs(g).sum()) > 0
+
+
+def test_ledgers_close_and_a_drifting_ledger_warns(small):
+    """The charge ledger of a healthy run closes to round-off and iterate stays quiet; a carry
+    whose initial charge is off by 1 % (a ledger that no longer closes) gives one warning."""
+    import warnings
+
+    s0 = small.initial_state()
+    carry = jrun.init_carry(small, s0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", jrun.LedgerDriftWarning)
+        chunks = list(jrun.iterate(small, n_steps=4, state=s0, carry=carry))
+    closure = jrun.ledger_closure(small, chunks[-1].state, chunks[-1].carry)
+    assert closure["charge"] < 1e-12
+    bad = dict(carry, charge0=carry["charge0"] * 1.01)
+    with pytest.warns(jrun.LedgerDriftWarning, match="charge ledger closes only to"):
+        list(jrun.iterate(small, n_steps=4, state=s0, carry=bad))
