@@ -505,6 +505,13 @@ def schedule_scene(scene: Scene, schedule: Schedule) -> Scene:
 # =============================================================================================
 # the differentiable rollout
 # =============================================================================================
+#: Policy of the per-step ``jax.checkpoint``: keep each step's self field ((n, d) floats, named
+#: "self_field" in jaxspark.step.environment) so rematerialising the step in the backward pass
+#: does not redo the O(n^2) field sum (its VJP still recomputes the sum's pair terms, inside the
+#: field's own per-block checkpoint). Measured on the leader tip: see docs/gradients.md, Cost.
+SAVE_FIELD = jax.checkpoint_policies.save_only_these_names("self_field")
+
+
 def _cut(tree, flag):
     """stop_gradient on the float leaves of ``tree`` where ``flag`` (a traced bool)."""
     def f(a):
@@ -555,7 +562,7 @@ def schedule_rollout(scene: Scene, state, params, t_stop, nbrs=None, *,
             obs[k] = jnp.asarray(fn(scene, new))
         return (new, nb2, carry), obs
 
-    body = jax.checkpoint(one) if checkpoint in ("step", "sqrt") else one
+    body = jax.checkpoint(one, policy=SAVE_FIELD) if checkpoint in ("step", "sqrt") else one
     c0 = (state, nbrs, init_carry(scene, state))
     if checkpoint != "sqrt" or n < 4:
         (st, nb, _), obs = jax.lax.scan(body, c0, (t_stop, cuts))

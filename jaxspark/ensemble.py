@@ -18,10 +18,21 @@ fails, see ../shared/reference). The member count is padded to a multiple of the
 (copies of the last member, dropped afterwards). Results are the same numbers as an
 unsharded run (tests/test_ensemble.py checks 4 fake CPU devices).
 
-Step count. All members take the same number of steps. With ``dt`` (a fixed step) that is
-ceil(t_end / dt); otherwise an undifferentiated adaptive run of member 0 is counted and
-``margin`` times that many steps are taken -- a member that reaches t_end stops advancing
-(its later steps have dt = 0), ``reached_t_end`` flags members that did not get there.
+Step count. All members take the same number of steps (one vmapped scan). With ``dt`` (a
+fixed step) or ``n_steps`` that is one compiled call of ceil(t_end / dt) (or n_steps) steps.
+With adaptive steps (each member its own dt from its own limiters) the ensemble runs in
+compiled chunks of ``chunk_steps`` (default scene.chunk_steps) steps with a host check after
+each: it stops once every member has reached t_end (or after ``max_steps``, or when no member
+advanced in a chunk), so the waste is at most one chunk of idle steps for the members that
+finished first (a member at t_end stops advancing: its later steps have dt = 0 and repeat its
+last observables). ``reached_t_end`` flags members that did not get there. (Before: an extra
+sequential adaptive run of member 0 counted the steps and 1.5x that many were taken.)
+
+Cost. Each member-step costs what one sequential step costs in arithmetic: vmap removes only
+the per-step overhead (dispatch, loop, small ops). For the n = 46 leader tip the O(n^2) ring
+field is ~85 % of a step on a CPU (scripts/bench_ensemble.py ``profile``), so there the
+ensemble's gain over sequential compiled runs is bounded by the cores it spreads over, not by
+vmap; the large gains are on accelerators, where one small member leaves the device idle.
 
 Neighbour lists: one list sized (box and capacity) to cover every member's initial
 positions is allocated on the host, broadcast to all members (each rebuilds it for its own
@@ -36,6 +47,7 @@ and the same ``ensemble`` call shards members across them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, NamedTuple, Optional, Sequence
 
@@ -150,15 +162,9 @@ def _allocate_common(scene: Scene, states, capacity_multiplier: float):
     )
 
 
-def _count_steps(scene: Scene, params, state, t_end: float, margin: float) -> int:
-    from .run import simulate
-
-    res = simulate(scene, params, t_end=t_end, state=state)
-    return max(1, int(math.ceil(margin * res.n_steps)))
-
-
 def ensemble(scene: Scene, keys=None, params=None, *, states=None, t_end: Optional[float] = None,
-             n_steps: Optional[int] = None, dt: Optional[float] = None, margin: float = 1.5,
+             n_steps: Optional[int] = None, dt: Optional[float] = None,
+             chunk_steps: Optional[int] = None, max_steps: int = 1_000_000,
              devices: Optional[Sequence] = None, shard: bool = True,
              capacity_multiplier: float = 1.0, max_reallocations: int = 3) -> EnsembleResult:
     """Run M members of ``scene`` at once (vmap + jit, sharded over ``devices``).
@@ -168,7 +174,8 @@ def ensemble(scene: Scene, keys=None, params=None, *, states=None, t_end: Option
     states: a list of initial States instead of keys. With both keys and batched params the
     member counts must agree (member i uses key i and params i). t_end [s] defaults to
     scene.t_end; dt: a fixed step (sets ``scene.solver.dt_fixed``); n_steps: steps per member
-    (default: see the module docstring). shard=False runs on the default device only.
+    (default: see the module docstring); chunk_steps / max_steps: the adaptive-step chunks and
+    the step bound. shard=False runs on the default device only.
     Returns an :class:`EnsembleResult`.
     """
 
@@ -212,18 +219,25 @@ def ensemble(scene: Scene, keys=None, params=None, *, states=None, t_end: Option
     if p_batched is None:
         one = default if params is None else params
         p_batched = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(jnp.asarray(a), (M,) + jnp.shape(a)), one)
-    if n_steps is None:
-        if scene.solver.dt_fixed is not None:
-            n_steps = int(math.ceil(t_end / scene.solver.dt_fixed * (1 - 1e-12)))
-        else:
-            p0 = jax.tree_util.tree_map(lambda a: a[0], p_batched)
-            n_steps = _count_steps(scene, p0, states[0], t_end, margin)
-    n_steps = int(n_steps)
-    if n_steps < 1:
-        raise _err("n_steps", n_steps, "an integer >= 1")
     k = int(scene.observe_every)
-    if n_steps % k and n_steps > k:
-        n_steps = int(math.ceil(n_steps / k) * k)  # rollout observes every k steps
+    adaptive = n_steps is None and scene.solver.dt_fixed is None
+    if adaptive:
+        chunk = int(scene.chunk_steps if chunk_steps is None else chunk_steps)
+        if chunk < 1:
+            raise _err("chunk_steps", chunk_steps, "an integer >= 1")
+        if int(max_steps) < 1:
+            raise _err("max_steps", max_steps, "an integer >= 1")
+        if chunk % k and chunk > k:
+            chunk = int(math.ceil(chunk / k) * k)
+    else:
+        if n_steps is None:
+            n_steps = int(math.ceil(t_end / scene.solver.dt_fixed * (1 - 1e-12)))
+        n_steps = int(n_steps)
+        if n_steps < 1:
+            raise _err("n_steps", n_steps, "an integer >= 1")
+        if n_steps % k and n_steps > k:
+            n_steps = int(math.ceil(n_steps / k) * k)  # rollout observes every k steps
+        chunk = n_steps
 
     devs = list(jax.devices() if devices is None else devices)
     n_dev = len(devs) if shard else 1
@@ -232,46 +246,68 @@ def ensemble(scene: Scene, keys=None, params=None, *, states=None, t_end: Option
     batch_states = _stack_states([states[i] for i in idx])
     batch_params = jax.tree_util.tree_map(lambda a: a[jnp.asarray(idx)], p_batched)
 
-    def member(state, p, nb):
-        # jaxspark.run.rollout's body, keeping the final neighbour list for the overflow check
-        from .run import _chunk_shape, _scan_steps, init_carry
+    from .run import _chunk_shape, _scan_steps, init_carry
 
-        n_blocks, kk = _chunk_shape(scene, n_steps)
-        (st, nb2, _), obs = _scan_steps(scene, state, p, nb, init_carry(scene, state),
-                                        jnp.asarray(t_end, state.positions.dtype),
-                                        jnp.asarray(np.iinfo(np.int32).max, jnp.int32),
-                                        n_blocks, kk)
+    n_blocks, kk = _chunk_shape(scene, chunk)
+    t_stop = jnp.asarray(t_end, batch_states.positions.dtype)
+    never = jnp.asarray(np.iinfo(np.int32).max, jnp.int32)
+
+    def member(state, p, nb, carry):
+        # jaxspark.run.rollout's body, keeping the neighbour list (overflow check) and the carry
+        (st, nb2, carry2), obs = _scan_steps(scene, state, p, nb, carry, t_stop, never,
+                                             n_blocks, kk)
         if nb2 is None:
-            return st, obs, jnp.asarray(False)
+            return st, nb2, carry2, obs, jnp.asarray(False)
         from .neighbors import overflowed  # (jax_md import only for scenes with neighbours)
 
-        return st, obs, overflowed(nb2)
+        return st, nb2, carry2, obs, overflowed(nb2)
+
+    fn = jax.vmap(member)
+    if shard and n_dev > 1:
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        sh = NamedSharding(make_mesh(devs), P(ENSEMBLE_AXIS))
+        put = lambda tree: jax.tree_util.tree_map(lambda a: jax.device_put(a, sh), tree)  # noqa: E731
+        run_chunk = jax.jit(fn, out_shardings=sh)
+    else:
+        put = lambda tree: tree  # noqa: E731
+        run_chunk = jax.jit(fn)
+    carry0 = jax.jit(jax.vmap(functools.partial(init_carry, scene)))(batch_states)
+    target = t_end * (1 - 1e-9)
 
     for attempt in range(int(max_reallocations) + 1):
         nb0 = _allocate_common(scene, states, capacity_multiplier) if scene.needs_neighbors else None
-        batch_nb = None if nb0 is None else jax.tree_util.tree_map(
+        nb = None if nb0 is None else jax.tree_util.tree_map(
             lambda a: jnp.broadcast_to(a, (M + pad,) + jnp.shape(a)), nb0)
-        fn = jax.vmap(member)
-        if shard and n_dev > 1:
-            from jax.sharding import NamedSharding, PartitionSpec as P
-
-            mesh = make_mesh(devs)
-            sh = NamedSharding(mesh, P(ENSEMBLE_AXIS))
-            put = lambda tree: jax.tree_util.tree_map(lambda a: jax.device_put(a, sh), tree)  # noqa: E731
-            args = (put(batch_states), put(batch_params), put(batch_nb))
-            out_states, obs, ovf = jax.jit(fn, out_shardings=sh)(*args)
-        else:
-            out_states, obs, ovf = jax.jit(fn)(batch_states, batch_params, batch_nb)
-        if not bool(np.any(np.asarray(ovf))):
+        st, p_in, nb, carry = put(batch_states), put(batch_params), put(nb), put(carry0)
+        rows, taken, ovf = [], 0, np.zeros((M + pad,), bool)
+        while True:
+            before = np.asarray(st.step)
+            st, nb, carry, obs, ovf_c = run_chunk(st, p_in, nb, carry)
+            rows.append(obs)
+            taken += chunk
+            ovf = np.asarray(ovf_c)
+            if not adaptive or ovf.any():
+                break
+            t_now = np.asarray(st.time)[:M]
+            if np.all(t_now >= target) or taken >= int(max_steps):
+                break
+            if np.array_equal(np.asarray(st.step), before):
+                break  # no member advanced (stalled): reached_t_end says which
+        if not ovf.any():
             break
         capacity_multiplier *= 1.5
     else:
         raise RuntimeError(f"ensemble: neighbour list still overflows after {max_reallocations} "
                            "reallocations (members "
-                           f"{np.nonzero(np.asarray(ovf)[:M])[0].tolist()})")
+                           f"{np.nonzero(ovf[:M])[0].tolist()})")
+    out_states = st
+    n_steps = taken
+    obs = {name: np.concatenate([np.asarray(jax.device_get(r[name])) for r in rows], axis=1)
+           for name in rows[0]}
     take = lambda a: a[:M]  # noqa: E731
     out_states = jax.tree_util.tree_map(take, out_states)
-    obs = {name: np.asarray(jax.device_get(v))[:M] for name, v in obs.items()}
+    obs = {name: v[:M] for name, v in obs.items()}
     mean = {name: v.mean(axis=0) for name, v in obs.items()}
     std = {name: (v.std(axis=0, ddof=1) if M > 1 else np.zeros_like(v[0], dtype=float))
            for name, v in obs.items() if np.issubdtype(v.dtype, np.floating)}

@@ -63,10 +63,37 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax_md import dataclasses as jdc
-from jax_md import partition, space
 
-from .geometry import check_geometry, spatial_dim
+
+def _light_jax_md() -> None:
+    """Let ``from jax_md import partition`` skip jax_md/__init__.py, which imports energy, nn
+    and rigid_body and compiles at import time (8.7 s CPU measured on 2 cores, against 0.08 s
+    for partition + space + dataclasses). Only when jax_md is not imported yet: a bare package
+    module over the same directory, whose other submodules (``jax_md.energy`` ...) still load
+    on first attribute access (PEP 562 ``__getattr__``)."""
+    import importlib
+    import importlib.util
+    import sys
+    import types
+
+    if "jax_md" in sys.modules:
+        return
+    spec = importlib.util.find_spec("jax_md")
+    if spec is None or not spec.submodule_search_locations:
+        return  # let the import below fail with its own message
+    pkg = types.ModuleType("jax_md")
+    pkg.__path__ = list(spec.submodule_search_locations)
+    pkg.__file__ = spec.origin
+    pkg.__spec__ = spec
+    pkg.__getattr__ = lambda name: importlib.import_module("jax_md." + name)
+    sys.modules["jax_md"] = pkg
+
+
+_light_jax_md()
+from jax_md import dataclasses as jdc  # noqa: E402
+from jax_md import partition, space  # noqa: E402
+
+from .geometry import check_geometry, spatial_dim  # noqa: E402
 
 __all__ = [
     "NeighborList",

@@ -229,7 +229,9 @@ def _scan_steps(scene: Scene, state, params, nbrs, carry, t_stop, step_stop, n_b
     """n_blocks x k steps; returns ((state, nbrs, carry), observables stacked over blocks)."""
     step_fn = make_step(scene).step_fn
 
-    @jax.checkpoint
+    # keep each step's self field (named in jaxspark.step.environment): the backward pass then
+    # rematerialises the step without redoing the O(n^2) sum (17 % faster grad, leader tip)
+    @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names("self_field"))
     def one(state, nbrs, carry):
         new, nbrs2, info = step_fn(state, params, nbrs, t_stop)
         run = (state.step < step_stop) & (carry["fault_step"] < 0)
@@ -266,6 +268,12 @@ def _scan_steps(scene: Scene, state, params, nbrs, carry, t_stop, step_stop, n_b
         return (state, nbrs, carry), obs
 
     return jax.lax.scan(outer, (state, nbrs, carry), None, length=n_blocks)
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_init_carry(scene: Scene):
+    """init_carry as one compiled call (eagerly its ~20 small ops each compile once per scene)."""
+    return jax.jit(functools.partial(init_carry, scene))
 
 
 @functools.lru_cache(maxsize=64)
@@ -327,7 +335,7 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
     elif int(state.step) == 0:
         scene.check_state(state)
     if carry is None:
-        carry = init_carry(scene, state)
+        carry = _compiled_init_carry(scene)(state)
     chunk_steps = int(chunk_steps or scene.chunk_steps)
     n_blocks, k = _chunk_shape(scene, chunk_steps)
     stepper = make_step(scene)
@@ -360,7 +368,8 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         steps = _host_ints(obs["step"])
         prev = np.concatenate([[step_before], steps[:-1]])
         keep = np.nonzero(steps > prev)[0]
-        obs = {name: v[keep] for name, v in obs.items()}
+        if len(keep) < len(steps):  # (eager gathers, one per observable: only when needed)
+            obs = {name: v[keep] for name, v in obs.items()}
         t_now = float(state.time)
         s_now = int(state.step)
         reason = None
@@ -415,7 +424,8 @@ def simulate(scene: Scene, params=None, *, t_end: Optional[float] = None,
                          state=state, stop=stop):
         rows.append(chunk.observables)
         last = chunk
-    obs = {k: jnp.concatenate([r[k] for r in rows], axis=0) for k in rows[0]}
+    obs = rows[0] if len(rows) == 1 else {
+        k: jnp.concatenate([r[k] for r in rows], axis=0) for k in rows[0]}
     totals = {k: last.carry[k] for k in dg.LEDGER_TERMS + ("outflow_charge", "outflow_counts",
                                                           "chemistry_counts")}
     return Result(state=last.state, observables=obs, totals=totals, stop_reason=last.stop_reason,

@@ -45,6 +45,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 import numpy as np
 
 from . import transport as tr
@@ -256,7 +257,9 @@ def environment(scene: Scene, state: State, params, nbrs) -> Env:
     # --- field -------------------------------------------------------------------------------
     E = jnp.zeros((n, d), dtype)
     if scene.space_charge:
-        E = E + _self_field(scene, state, params)
+        # named so a checkpointed rollout can keep it (policy SAVE_FIELD) instead of
+        # recomputing the O(n^2) sum when it rematerialises the step in the backward pass
+        E = E + checkpoint_name(_self_field(scene, state, params), "self_field")
     ext = _external_field(scene, params)
     if ext is not None:
         E = E + ext.field(state.positions, scene.geometry)

@@ -3,10 +3,14 @@ run one after another (one compiled single-member rollout, called M times).
 
 Scene: leader tip, n = 46 net-charge particles, random placement per PRNG key, fixed dt = 1 ns,
 ``--steps`` steps (default 200). M = 1, 4, 16, 64, 256 (``--members``). Reported per M: the
-ensemble's run time (compiled, best of 3), the sequential time (M x best single run), the
-speedup (goal >= 8 at M = 64), compile times, and member-steps per second. Writes
-docs/benchmarks/ensemble.json and docs/figures/ensemble_throughput.png. Timings are
-wall-clock on a shared machine (noisy).
+ensemble's run time (compiled, best of 3), two sequential baselines -- the one compiled
+single-member rollout called M times (the hardware floor) and ``jaxspark.simulate`` called M
+times (what a user's loop does: host loop per chunk, compiled once) -- the speedups (goal >= 8
+at M = 64), compile times and member-steps per second; each time as wall clock and as this
+process's CPU time (``time.process_time``, all threads: less sensitive to other users of a
+shared machine). ``profile``: CPU time of one self-field evaluation against one whole step
+(the per-member work that vmap cannot amortise). Writes docs/benchmarks/ensemble.json and
+docs/figures/ensemble_throughput.png.
 """
 
 from __future__ import annotations
@@ -39,19 +43,55 @@ def machine() -> dict:
             "date": datetime.datetime.now().isoformat(timespec="seconds")}
 
 
-def best_of(fn, repeat=3):
-    best = math.inf
+def best_of(fn, repeat=2):
+    """(best wall s, best CPU s) over ``repeat`` calls."""
+    best, cpu = math.inf, math.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn())
         best = min(best, time.perf_counter() - t0)
-    return best
+        cpu = min(cpu, time.process_time() - c0)
+    return best, cpu
+
+
+def timed_once(fn):
+    t0, c0 = time.perf_counter(), time.process_time()
+    jax.block_until_ready(fn())
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def profile_step(sc, state, params, reps: int = 20) -> dict:
+    """CPU time of 50 self-field evaluations and of 50 whole steps (each in a lax.scan)."""
+    from jaxspark.step import _self_field, make_step
+
+    step_fn = make_step(sc).step_fn
+
+    def fields(s):
+        def body(c, _):
+            E = _self_field(sc, c, params)
+            return c._replace(positions=c.positions + 1e-15 * E), None
+        return jax.lax.scan(body, s, None, length=50)[0]
+
+    def steps(s):
+        def body(c, _):
+            return step_fn(c, params, None, 1.0)[0], None
+        return jax.lax.scan(body, s, None, length=50)[0]
+
+    out = {}
+    for name, f in (("field", fields), ("step", steps)):
+        fn = jax.jit(f)
+        jax.block_until_ready(fn(state))
+        out[f"{name}_cpu_ms"] = 1e3 * best_of(lambda: fn(state), reps)[1] / 50
+    out["field_share_of_step"] = out["field_cpu_ms"] / out["step_cpu_ms"]
+    out["pairs"] = int(state.positions.shape[0]) ** 2
+    out["field_cpu_ns_per_pair"] = 1e6 * out["field_cpu_ms"] / out["pairs"]
+    return out
 
 
 def main(argv=None) -> int:
     from jaxspark import scenes
     from jaxspark.ensemble import _stack_states, member_keys
-    from jaxspark.run import rollout
+    from jaxspark.run import rollout, simulate
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=200)
@@ -70,11 +110,14 @@ def main(argv=None) -> int:
     states = [sc.initial_state(kmax[i]) for i in range(max(args.members))]
     t_states = time.perf_counter() - t0
 
+    prof = profile_step(sc, states[0], params)
+    print(json.dumps({"profile": prof}), flush=True)
     single = jax.jit(lambda st: rollout(sc, st, params, T, t_stop=t_end))
     t0 = time.perf_counter()
     jax.block_until_ready(single(states[0]))
     single_compile = time.perf_counter() - t0
-    t_single = best_of(lambda: single(states[0]))
+    t_single, c_single = best_of(lambda: single(states[0]))
+    simulate(sc, params, t_end=t_end, state=states[0])  # compile once
     rows = []
     for M in args.members:
         batch = _stack_states(states[:M])
@@ -83,25 +126,37 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(batch, pb))
         comp = time.perf_counter() - t0
-        t_ens = best_of(lambda: fn(batch, pb))
+        t_ens, c_ens = best_of(lambda: fn(batch, pb))
         # sequential: every member through the one compiled single-member function
-        t0 = time.perf_counter()
-        for i in range(M):
-            jax.block_until_ready(single(states[i]))
-        t_seq = time.perf_counter() - t0
+        t_seq, c_seq = timed_once(lambda: [single(states[i]) for i in range(M)])
+        # sequential jaxspark.simulate (same scene: compiled once above)
+        t_sim, c_sim = timed_once(lambda: [simulate(sc, params, t_end=t_end, state=states[i]).state
+                                           for i in range(M)])
         # same numbers: member 0 of the batch vs its own single run
         s0, o0 = single(states[0])
         same = float(np.max(np.abs(np.asarray(out[1]["power"][0]) - np.asarray(o0["power"]))))
-        row = {"members": M, "ensemble_s": t_ens, "ensemble_compile_s": comp,
-               "sequential_s": t_seq, "speedup": t_seq / t_ens,
-               "member_steps_per_s": M * T / t_ens, "max_abs_diff_member0_W": same}
+        row = {"members": M, "ensemble_s": t_ens, "ensemble_cpu_s": c_ens,
+               "ensemble_compile_s": comp,
+               "sequential_s": t_seq, "sequential_cpu_s": c_seq,
+               "sequential_simulate_s": t_sim, "sequential_simulate_cpu_s": c_sim,
+               "speedup": t_seq / t_ens, "speedup_cpu": c_seq / c_ens,
+               "speedup_vs_simulate": t_sim / t_ens, "speedup_vs_simulate_cpu": c_sim / c_ens,
+               "member_steps_per_s": M * T / t_ens,
+               "cpu_ms_per_member_step": 1e3 * c_ens / (M * T),
+               "max_abs_diff_member0_W": same, "load_average": list(os.getloadavg())}
         rows.append(row)
         print(json.dumps(row), flush=True)
     out = {"description": "ensemble throughput (scripts/bench_ensemble.py)",
            "machine": machine(), "scene": "leader-tip n=46 (net), fixed dt",
            "dt_s": args.dt, "steps": T, "initial_states_s": t_states,
-           "single_compile_s": single_compile, "single_run_s": t_single, "rows": rows,
-           "goal": "speedup >= 8 at 64 members"}
+           "single_compile_s": single_compile, "single_run_s": t_single,
+           "single_run_cpu_s": c_single,
+           "single_cpu_ms_per_step": 1e3 * c_single / T, "profile": prof, "rows": rows,
+           "goal": "speedup >= 8 at 64 members",
+           "note": ("speedup: wall clock; speedup_cpu: process CPU time (robust to other users of "
+                    "a shared machine). The per-member work is dominated by the O(n^2) ring "
+                    "field (profile.field_share_of_step), which vmap batches but cannot remove, "
+                    "so on a CPU the ceiling is ~1/(1 - field share) x the cores XLA uses.")}
     os.makedirs(os.path.dirname(OUT_JSON), exist_ok=True)
     with open(OUT_JSON, "w") as fh:
         json.dump(out, fh, indent=1)
@@ -112,7 +167,9 @@ def main(argv=None) -> int:
 
     fig, ax = plt.subplots(figsize=(5, 4))
     Ms = [r["members"] for r in rows]
-    ax.loglog(Ms, [r["speedup"] for r in rows], "o-", label="ensemble / sequential")
+    ax.loglog(Ms, [r["speedup"] for r in rows], "o-", label="vs compiled rollout x M (wall)")
+    ax.loglog(Ms, [r["speedup_cpu"] for r in rows], "s--", label="vs compiled rollout x M (CPU)")
+    ax.loglog(Ms, [r["speedup_vs_simulate"] for r in rows], "^-", label="vs simulate() x M (wall)")
     ax.axhline(8, color="k", lw=0.5, label="goal 8x")
     ax.set_xlabel("members M")
     ax.set_ylabel("speedup")

@@ -68,6 +68,45 @@ def timed(fn, *args, repeat: int = 3):
     return first, best, out
 
 
+def timed_cpu(fn, *args, repeat: int = 3):
+    """(compile + first run wall s, best wall s, best CPU s of this process (all threads))."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best, cpu = math.inf, math.inf
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return first, best, cpu
+
+
+def field_profile() -> dict:
+    """Where reverse mode spends its time: CPU ms of the leader tip's self field (n = 46, axisym
+    rings, cubic-smeared) forward, reverse (grad of sum E^2) and forward-mode (jvp), with and
+    without the field's own per-block jax.checkpoint (direct_sum(checkpoint=...))."""
+    from jaxspark.field.direct import direct_sum
+    from jaxspark.field.pair import resolve_pair_model
+
+    sc = leader_tip()
+    st = sc.initial_state()
+    x, h, q = st.positions, st.h, st.counts * 1.602176634e-19
+    model = resolve_pair_model("axisym", 0.0, "cubic")
+    out = {}
+    for ck in (True, False):
+        def L(x, ck=ck):
+            E = direct_sum(model, x, x, q, 0.0, kind="field", source_h=h, target_h=h, checkpoint=ck)
+            return jnp.sum(E * E)
+        f = timed_cpu(jax.jit(L), x, repeat=20)[2]
+        g = timed_cpu(jax.jit(jax.grad(L)), x, repeat=20)[2]
+        j = timed_cpu(jax.jit(lambda x, L=L: jax.jvp(L, (x,), (jnp.ones_like(x),))), x, repeat=20)[2]
+        key = "block_checkpoint" if ck else "no_block_checkpoint"
+        out[key] = {"forward_cpu_ms": 1e3 * f, "grad_cpu_ms": 1e3 * g, "jvp_cpu_ms": 1e3 * j,
+                    "grad_over_forward": g / f, "jvp_over_forward": j / f}
+    return out
+
+
 def leader_tip(**kw):
     from jaxspark import scenes
 
@@ -305,6 +344,9 @@ def section_dtmode(quick: bool) -> dict:
 
 
 # =============================================================================================
+COST_TS: list = []  # --T (cost section rollout lengths), empty: the defaults
+
+
 def section_cost(quick: bool) -> dict:
     from jaxspark import calibrate as cal
 
@@ -312,7 +354,9 @@ def section_cost(quick: bool) -> dict:
     sc = leader_tip()
     state = sc.initial_state()
     params = sc.default_params()
-    Ts = [100, 300, 1000] if quick else [100, 300, 1000, 3000, 10000]
+    Ts = COST_TS or ([100, 300, 1000] if quick else [100, 300, 1000, 3000, 10000])
+    prof = field_profile()
+    print(json.dumps({"field_profile": prof}), flush=True)
     rows = []
     for T in Ts:
         sch = cal.make_schedule(sc, T * dt, dt=dt)
@@ -325,22 +369,25 @@ def section_cost(quick: bool) -> dict:
             th = jnp.zeros(2)
             if ck == "step":
                 fwd = jax.jit(loss)
-                c_f, r_f, _ = timed(fwd, th)
-                row["forward_s"] = r_f
+                c_f, r_f, u_f = timed_cpu(fwd, th)
+                row["forward_s"], row["forward_cpu_s"] = r_f, u_f
                 row["forward_compile_s"] = c_f
                 jf = jax.jit(jax.jacfwd(loss))
-                c_j, r_j, _ = timed(jf, th)
-                row["jacfwd_s"] = r_j
+                c_j, r_j, u_j = timed_cpu(jf, th)
+                row["jacfwd_s"], row["jacfwd_cpu_s"] = r_j, u_j
                 row["jacfwd_over_forward"] = r_j / r_f
+                row["jacfwd_over_forward_cpu"] = u_j / u_f
                 row["jacfwd_temp_MiB"] = jf.lower(th).compile().memory_analysis().temp_size_in_bytes / 2**20
             g = jax.jit(jax.grad(loss))
             comp = g.lower(th).compile()
             row[f"grad_{ck}_temp_MiB"] = comp.memory_analysis().temp_size_in_bytes / 2**20
-            c_g, r_g, _ = timed(comp, th)
-            row[f"grad_{ck}_s"] = r_g
+            c_g, r_g, u_g = timed_cpu(comp, th)
+            row[f"grad_{ck}_s"], row[f"grad_{ck}_cpu_s"] = r_g, u_g
         for ck in ("none", "step", "sqrt"):
             if f"grad_{ck}_s" in row:
                 row[f"grad_{ck}_over_forward"] = row[f"grad_{ck}_s"] / row["forward_s"]
+                row[f"grad_{ck}_over_forward_cpu"] = row[f"grad_{ck}_cpu_s"] / row["forward_cpu_s"]
+        row["load_average"] = list(os.getloadavg())
         rows.append(row)
         print(json.dumps(row), flush=True)
     _fig_cost(rows)
@@ -353,8 +400,11 @@ def section_cost(quick: bool) -> dict:
         return float(np.polyfit(x, y, 1)[0])
 
     return {"scene": "leader-tip n=46, fixed dt = 1 ns, loss = mean power", "params": 2,
-            "rows": rows, "memory_exponent": {k: slope(f"grad_{k}_temp_MiB")
-                                              for k in ("none", "step", "sqrt")}}
+            "rows": rows, "field_profile": prof,
+            "note": ("*_over_forward: wall-clock ratios; *_over_forward_cpu: ratios of process CPU "
+                     "time (robust to other users of the shared machine)."),
+            "memory_exponent": {k: slope(f"grad_{k}_temp_MiB")
+                                for k in ("none", "step", "sqrt")}}
 
 
 def _fig_cost(rows):
@@ -366,15 +416,15 @@ def _fig_cost(rows):
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     for ck in ("none", "step", "sqrt"):
         T = [r["T"] for r in rows if f"grad_{ck}_s" in r]
-        ax[0].loglog(T, [r[f"grad_{ck}_over_forward"] for r in rows if f"grad_{ck}_s" in r], "o-",
+        ax[0].loglog(T, [r[f"grad_{ck}_over_forward_cpu"] for r in rows if f"grad_{ck}_s" in r], "o-",
                      label=f"grad, checkpoint={ck}")
         ax[1].loglog(T, [r[f"grad_{ck}_temp_MiB"] for r in rows if f"grad_{ck}_s" in r], "o-",
                      label=f"grad, checkpoint={ck}")
     T = [r["T"] for r in rows]
-    ax[0].loglog(T, [r["jacfwd_over_forward"] for r in rows], "s--", label="jacfwd (P = 2)")
+    ax[0].loglog(T, [r["jacfwd_over_forward_cpu"] for r in rows], "s--", label="jacfwd (P = 2)")
     ax[0].axhline(4, color="k", lw=0.5)
     ax[0].set_xlabel("steps T")
-    ax[0].set_ylabel("time / forward time")
+    ax[0].set_ylabel("CPU time / forward CPU time")
     ax[0].legend(fontsize=8)
     ax[1].set_xlabel("steps T")
     ax[1].set_ylabel("compiled temporaries (MiB)")
@@ -431,7 +481,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--section", action="append", choices=sorted(SECTIONS))
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    ap.add_argument("--T", type=int, nargs="*", default=[],
+                    help="cost section: rollout lengths (default 100 300 1000 3000 10000)")
     args = ap.parse_args(argv)
+    COST_TS[:] = list(args.T)
     sections = args.section or list(SECTIONS)
     data = {}
     if os.path.exists(OUT_JSON):

@@ -206,6 +206,21 @@ def _tiny_adaptive_scene():
                  t_end=4e-9, observe_every=1, chunk_steps=10)
 
 
+def test_frozen_schedule_is_the_adaptive_step_ends_plus_data_times():
+    """dt_mode 'frozen': the step ends of an undifferentiated adaptive jaxspark.simulate run
+    (observe_every = 1) with the data times inserted exactly, increasing, ending at t_end."""
+    from jaxspark.run import simulate
+
+    sc = _tiny_adaptive_scene()
+    extra = [1e-9, 2.5e-9]
+    s = cal.make_schedule(sc, sc.t_end, dt_mode="frozen", include_times=extra)
+    ref = np.asarray(simulate(sc.replace(observe_every=1), t_end=sc.t_end).observables["time"])
+    assert s.mode == "frozen" and s.t_stop[-1] == sc.t_end and len(ref) > 5
+    assert np.all(np.diff(s.t_stop) > 0) and set(extra) <= set(s.t_stop.tolist())
+    np.testing.assert_allclose(np.setdiff1d(s.t_stop, extra), ref, rtol=1e-12)
+
+
+@pytest.mark.slow
 def test_frozen_schedule_lbfgs_fit_with_window_average():
     """Frozen adaptive schedule (no dt given), lbfgs: the electron mobility x1.25 and the field
     x0.8 recovered to 1e-3 from synthetic (noise-free) mean-velocity samples and a time-averaged

@@ -78,6 +78,32 @@ def test_mean_and_spread_are_member_statistics(keyed):
     assert np.all(res.std["power"] > 0)
 
 
+def test_adaptive_ensemble_runs_in_chunks_until_every_member_is_done():
+    """Adaptive steps (CFL h / (mu |E|)), no dt, 3 members with electron mobility x0.6, 1, 1.5
+    (so each takes its own number of steps): each equals its own jaxspark.simulate run (final
+    positions and time to 1e-12 relative, same step count), all reach t_end, and the ensemble
+    stops within one chunk (10 steps) of the slowest member instead of a fixed step margin."""
+    from jaxspark.run import simulate
+    from jaxspark.scene import Safety
+
+    sc = tiny_scene().replace(space_charge=False, t_end=2e-9,
+                              solver=Solver(field_kernel=None, safety=Safety(cfl=0.05)))
+    base = sc.default_params()
+    ps = [dict(base, log_mobility=base["log_mobility"].at[0].add(np.log(m))) for m in (0.6, 1.0, 1.5)]
+    res = ensemble(sc, params=ps, chunk_steps=10)
+    assert res.reached_t_end.all()
+    steps = []
+    for i, p in enumerate(ps):
+        ref = simulate(sc, p)
+        steps.append(ref.n_steps)
+        np.testing.assert_allclose(np.asarray(res.states.positions[i]),
+                                   np.asarray(ref.state.positions), rtol=1e-12)
+        assert float(res.states.time[i]) == pytest.approx(float(ref.state.time), rel=1e-12)
+        assert int(res.states.step[i]) == ref.n_steps
+    assert len(set(steps)) == 3 and max(steps) > 10, steps  # own step counts, several chunks
+    assert max(steps) <= res.n_steps < max(steps) + 10, (steps, res.n_steps)
+
+
 @pytest.mark.slow
 def test_params_ensemble_with_neighbour_list():
     """gaussian-drift (SPH diffusion, neighbour list) over 3 diffusion multipliers: each member
@@ -113,22 +139,20 @@ import numpy as np
 sys.path.insert(0, {tests!r})
 from test_ensemble import tiny_scene
 from jaxspark.ensemble import ensemble
-sc = tiny_scene()
-a = ensemble(sc, keys=6, shard=True)
-b = ensemble(sc, keys=6, shard=False)
-diff = max(float(np.max(np.abs(a.observables[k] - b.observables[k]) /
-                        np.maximum(np.abs(b.observables[k]), 1e-300)))
-           for k in ("power", "mean_velocity", "charge"))
+a = ensemble(tiny_scene(), keys=3, shard=True)
 print(json.dumps({{"devices": len(jax.devices()), "n_devices": a.n_devices,
-                  "members": a.n_members, "diff": diff,
-                  "positions_diff": float(np.max(np.abs(np.asarray(a.states.positions)
-                                                       - np.asarray(b.states.positions))))}}))
+                  "members": a.n_members,
+                  "obs": {{k: np.asarray(a.observables[k]).tolist()
+                          for k in ("power", "mean_velocity", "charge")}},
+                  "positions": np.asarray(a.states.positions).tolist()}}))
 """
 
 
-def test_sharded_over_4_fake_devices_matches_unsharded():
-    """In a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4: 6 members
-    (padded to 8) sharded over 4 CPU devices give the unsharded numbers to 1e-13."""
+def test_sharded_over_4_fake_devices_matches_unsharded(keyed):
+    """In a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4: 3 members
+    (padded to 4) sharded over 4 CPU devices give this process's unsharded numbers (the
+    module's 3-key ensemble, one device) to 1e-13 relative (positions to 1e-18 m)."""
+    _, ref = keyed
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
     env["JAX_PLATFORMS"] = "cpu"
@@ -137,8 +161,22 @@ def test_sharded_over_4_fake_devices_matches_unsharded():
                          timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     rep = json.loads(out.stdout.strip().splitlines()[-1])
-    assert rep["devices"] == 4 and rep["n_devices"] == 4 and rep["members"] == 6
-    assert rep["diff"] <= 1e-13 and rep["positions_diff"] <= 1e-18
+    assert rep["devices"] == 4 and rep["n_devices"] == 4 and rep["members"] == 3
+    for k, v in rep["obs"].items():
+        b = ref.observables[k]
+        rel = np.max(np.abs(np.asarray(v) - b) / np.maximum(np.abs(b), 1e-300))
+        assert rel <= 1e-13, (k, rel)
+    assert np.max(np.abs(np.asarray(rep["positions"]) - np.asarray(ref.states.positions))) <= 1e-18
+
+
+def test_light_jax_md_import_keeps_the_full_package_reachable():
+    """jaxspark.neighbors imports jax_md.partition without jax_md/__init__ (which compiles at
+    import); the rest of jax_md still loads on attribute access (a peer reference needs it)."""
+    import jaxspark.neighbors  # noqa: F401
+    import jax_md
+
+    assert callable(jax_md.partition.neighbor_list)
+    assert callable(jax_md.interpolate.spline)  # a submodule not imported by partition
 
 
 def test_bad_input():
@@ -154,6 +192,8 @@ def test_bad_input():
         ensemble(sc, keys=2, dt=0.0)
     with pytest.raises(ValueError, match="keys"):
         member_keys(0)
+    with pytest.raises(ValueError, match="chunk_steps"):
+        ensemble(sc.replace(solver=Solver(field_kernel=None)), keys=2, chunk_steps=0)
     with pytest.raises(ValueError, match="leading"):
         stack_params({**p, "log_external": jnp.zeros((3,)), "log_mobility": jnp.zeros((4, 2))},
                      None, p)
