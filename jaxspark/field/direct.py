@@ -82,7 +82,10 @@ def _direct_core(tgt, src, q, length, hs, ht, *, model, kind, exclude_self, bloc
         t, hti, ii = args
         return _block_sum(model, kind, exclude_self, t, hti, ii, src, q, hs, length, n)
 
-    if checkpoint:
+    if checkpoint and nb > 1:
+        # one block (M N <= ~1.5e5 pairs in float64: a few cache-sized planes) needs no
+        # rematerialisation; skipping it saves a third pass in reverse mode (the rollout's own
+        # per-step checkpoint already bounds memory over time)
         body = jax.checkpoint(body)
     if nb == 1:
         out = body((tb[0], None if htb is None else htb[0], idx[0]))[None]
