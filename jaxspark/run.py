@@ -27,6 +27,7 @@ residual).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -301,6 +302,28 @@ def _host_ints(x) -> np.ndarray:
         return np.array([int(v) for v in x])
 
 
+def _no_initial(scene, key):  # pragma: no cover - never called: the driver has its state
+    raise RuntimeError("dynamics_scene(...) has no initial condition")
+
+
+def dynamics_scene(scene: Scene, params):
+    """(scene', params') with the same dynamics, keyed only on what the step compiles.
+
+    The seed, initial condition, analytic reference and description are not part of the step;
+    an external point charge Q enters as sign(Q) x 1 C with ``log_external`` shifted by ln|Q|
+    (the step scales it by exp(log_external)), so scenes that differ only in those share one
+    compiled chunk (a seed ensemble of the leader tip, whose tip charge is refitted per seed,
+    compiled once per seed before). Gradients w.r.t. log_external are unchanged (a shift).
+    """
+    changes = dict(seed=0, reference=None, description="", initial=_no_initial)
+    ext = scene.external
+    if (ext.kind == "point_charge" and ext.charge != 0.0 and isinstance(params, dict)
+            and "log_external" in params):
+        changes["external"] = dataclasses.replace(ext, charge=math.copysign(1.0, ext.charge))
+        params = dict(params, log_external=params["log_external"] + math.log(abs(ext.charge)))
+    return dataclasses.replace(scene, **changes), params
+
+
 def _chunk_shape(scene: Scene, chunk_steps: int):
     k = int(scene.observe_every)
     L = int(chunk_steps)
@@ -338,18 +361,21 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         carry = _compiled_init_carry(scene)(state)
     chunk_steps = int(chunk_steps or scene.chunk_steps)
     n_blocks, k = _chunk_shape(scene, chunk_steps)
-    stepper = make_step(scene)
+    # compile against the scene's dynamics only: a new seed (or a refitted tip charge) reuses
+    # the compiled chunk instead of recompiling it
+    dyn, dyn_params = dynamics_scene(scene, params)
+    stepper = make_step(dyn)
     nbrs = stepper.neighbors(state)
     t_stop = jnp.asarray(np.inf if t_end is None else float(t_end), state.positions.dtype)
     step0 = int(state.step)
     step_stop = jnp.asarray(np.iinfo(np.int32).max if n_steps is None else step0 + int(n_steps),
                             jnp.int32)
-    fn = _compiled_chunk(scene, n_blocks, k)
+    fn = _compiled_chunk(dyn, n_blocks, k)
     warned = False
     while True:
         tries = 0
         while True:
-            (new, nbrs_new, carry_new), obs = fn(state, params, nbrs, carry, t_stop, step_stop)
+            (new, nbrs_new, carry_new), obs = fn(state, dyn_params, nbrs, carry, t_stop, step_stop)
             if not _overflow(nbrs_new):
                 break
             tries += 1
@@ -358,7 +384,7 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
                                    f"(step {int(state.step)})")
             from .step import reallocate_neighbors
 
-            nbrs = reallocate_neighbors(scene, state, nbrs_new, new)
+            nbrs = reallocate_neighbors(dyn, state, nbrs_new, new)
             _log.info("neighbour list overflowed in the chunk from step %d: reallocated "
                       "(capacity %s), chunk recomputed", int(state.step),
                       getattr(nbrs, "capacity", "?"))
