@@ -394,6 +394,9 @@ def iterate_chunks(scene, params, *, t_end, n_steps, chunk_steps, state=None, ca
         if state is not None:
             kwargs["state"] = state
             kwargs["carry"] = carry
+        make_stop = getattr(getattr(scene, "initial", None), "make_stop", None)
+        if callable(make_stop):  # the scene's own stop criterion (leader tip: steady state)
+            kwargs["stop"] = make_stop()
         yield from it(scene, params, **kwargs)
         return
     simulate = _simulate_fn()

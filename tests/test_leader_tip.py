@@ -362,3 +362,212 @@ def test_state_and_params_refits_the_central_charge_per_key(scene):
     q1 = scene.external.charge * math.exp(float(p1["log_external"]))
     assert q1 == pytest.approx(other.external.charge, rel=1e-12)
     np.testing.assert_array_equal(np.asarray(st1.counts), np.asarray(other.initial_state().counts))
+
+
+# --- physics of the run: energy exchange, steady-state stop ------------------------------------
+def test_ion_energy_exchange_gives_the_wannier_temperature():
+    """Eq. 3's steady state with nu' = 3 e / (M_g mu): (3/2) k (T - T_g) = M_g v_d^2 / 2
+    (Wannier), through jaxspark.transport.energy_update over a long step (rel 1e-9)."""
+    from jaxspark.transport import energy_update
+
+    mu = 2.39e-4
+    m_g = 28.96 * units.AMU
+    nu = lt.ion_energy_exchange_frequency(mu, m_g)
+    assert nu == pytest.approx(3 * units.ELEMENTARY_CHARGE / (m_g * mu), rel=1e-15)
+    e_field = jnp.asarray([1e6, 5e6, 1.5e7])
+    counts = jnp.asarray([1.0, 1e3, 1e6])
+    heat = counts * units.ELEMENTARY_CHARGE * mu * e_field**2  # W: counts x e v_d E
+    t1, _ = energy_update(jnp.full(3, 300.0), jnp.full(3, 300.0), heat, counts,
+                          jnp.full(3, nu), 0.0, 1e-6)
+    wannier = 300.0 + m_g * (mu * e_field) ** 2 / (3 * units.K_BOLTZMANN)
+    np.testing.assert_allclose(np.asarray(t1), np.asarray(wannier), rtol=1e-9)
+    with pytest.raises(ValueError, match="mobility"):
+        lt.ion_energy_exchange_frequency(-1.0)
+
+
+def test_net_scene_moves_with_momentum_and_the_energy_equation(scene):
+    sp = scene.species[0]
+    assert sp.transport.motion == "momentum" and scene.energy
+    # momentum-transfer frequency nu = e / (m mu) > 1e10 1/s: the drift limit after ~0.1 ns
+    mu = sp.transport.mobility
+    assert units.ELEMENTARY_CHARGE / (sp.mass * mu) > 1e10
+    assert sp.transport.energy_exchange_frequency == pytest.approx(
+        lt.ion_energy_exchange_frequency(mu), rel=1e-12)
+    drift = lt.leader_tip(motion="drift")
+    assert drift.species[0].transport.motion == "drift"
+    # no limiter can bind below dt_max = 1 ns (dielectric 185 ns, CFL >= 10 ns): fixed step,
+    # no neighbour list; a dt_max near those times keeps the adaptive step
+    assert scene.solver.dt_fixed == scene.solver.dt_max == 1e-9 and not scene.needs_neighbors
+    adaptive = lt.leader_tip(dt_max=1e-7)
+    assert adaptive.solver.dt_fixed is None and adaptive.solver.dt_max == 1e-7
+    with pytest.raises(ValueError, match="motion"):
+        lt.leader_tip(motion="ballistic")
+
+
+def test_steady_state_stop_accumulates_chunks_and_names_both_criteria():
+    s = lt.SteadyState(power_rtol=0.05, velocity_rtol=0.02, window=1e-8)
+    stop = lt.steady_state_stop(s)
+    t = np.arange(1, 41) * 1e-9
+    p = np.full(40, 2.0)
+    loss = np.where(t < 1.5e-8, 1.0, 1.99)  # balanced (0.5 %) from 15 ns on
+    v = np.stack([3.0 + 0.0 * t, 0.0 * t], axis=1)
+    reasons = []
+    for lo in range(0, 40, 5):  # chunks of 5 rows
+        sl = slice(lo, lo + 5)
+        reasons.append(stop(None, {"time": t[sl], "power": p[sl], "collisional_loss": loss[sl],
+                                   "mean_velocity": v[sl]}))
+    first = next(i for i, r in enumerate(reasons) if r is not None)
+    # the window [t_last - 10 ns, t_last] first lies inside the balanced part at t_last = 25 ns
+    assert t[first * 5 + 4] == pytest.approx(2.5e-8)
+    assert "(a)" in reasons[first] and "(b)" in reasons[first]
+    assert reasons[first].startswith("steady_state")
+    # the host (numpy) evaluation the stop uses is the jnp one
+    series = _series(t, p, loss, v[:, 0])
+    a, b = lt.steady_state_reached(series, s, xp=np), lt.steady_state_reached(series, s)
+    for x, y in zip(a, b):
+        assert float(x) == pytest.approx(float(y), rel=1e-12)
+
+
+# --- the run summary (jaxspark summary) ----------------------------------------------------------
+def _cap_fraction(s_k, h, radius):
+    """Fraction of a 3-D cubic-spline kernel centred at distance s_k from the centre that lies
+    inside the ball of ``radius``: integral of W(d) x (area of the sphere of radius d about the
+    particle inside the ball) dd (spherical-cap areas; scipy quad)."""
+    from scipy.integrate import quad
+
+    from jaxspark.kernels import get_kernel
+
+    kern = get_kernel("cubic")
+
+    def area(d):
+        if s_k == 0.0:
+            return 4 * np.pi * d * d if d <= radius else 0.0
+        if d + s_k <= radius:
+            return 4 * np.pi * d * d
+        if d >= s_k + radius or s_k >= d + radius:
+            return 0.0
+        c = (d * d + s_k * s_k - radius * radius) / (2 * d * s_k)
+        return 2 * np.pi * d * d * (1 - np.clip(c, -1, 1))
+
+    f = lambda d: float(kern.w(d, h, 3)) * area(d)  # noqa: E731
+    pts = sorted({abs(radius - s_k), radius + s_k})
+    pts = [x for x in pts if 0 < x < 2 * h]
+    return quad(f, 0.0, 2 * h, points=pts or None, limit=200, epsabs=0, epsrel=1e-10)[0]
+
+
+def test_centre_power_density_against_spherical_caps():
+    """Particles inside, straddling and outside the 1 cm ball: the shell-smoothed estimate
+    equals the exact kernel fraction inside (spherical caps, scipy quad) to rel 2e-4
+    (trapezoid on 4097 radii)."""
+    from jaxspark import diagnostics as dg
+
+    pos = np.array([[0.0, 0.0], [0.003, 0.002], [0.006, -0.007], [0.0, 0.0095], [0.02, 0.0]])
+    h = np.array([1e-3, 2e-3, 1.5e-3, 1e-3, 2e-3])
+    power = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    got = float(dg.centre_power_density(pos, power, h, radius=0.01, n_grid=4097))
+    s = np.hypot(pos[:, 0], pos[:, 1])
+    frac = np.array([_cap_fraction(float(sk), float(hk), 0.01) for sk, hk in zip(s, h)])
+    assert frac[0] == pytest.approx(1.0, rel=1e-9) and frac[-1] == 0.0 and 0.1 < frac[3] < 0.9
+    want = float(np.sum(power * frac)) / (4 / 3 * np.pi * 0.01**3)
+    assert got == pytest.approx(want, rel=2e-4)
+    with pytest.raises(ValueError, match="radius"):
+        dg.centre_power_density(pos, power, h, radius=0.0)
+
+
+def test_charge_density_extremes_single_particle_and_own_species():
+    """One particle: rho = Q <W>(s_k; s_k, h) with <W> = 1/(2 s^2) int_0^{2s} W(d) d dd (scipy
+    quad, rel 1e-3: 1024-point interpolation grid); a particle of another species does not
+    change it; signs: max > 0 > min for a + and a - particle."""
+    from scipy.integrate import quad
+
+    from jaxspark import diagnostics as dg
+    from jaxspark.kernels import get_kernel
+
+    kern = get_kernel("cubic")
+    s_k, h, q = 0.004, 1e-3, 2e-9
+    shell = quad(lambda d: float(kern.w(d, h, 3)) * d, 0, 2 * s_k, points=[s_k - 2 * h],
+                 epsrel=1e-12)[0] / (2 * s_k**2)
+    pos = np.array([[s_k, 0.0], [0.05, 0.03]])
+    hi, lo = dg.charge_density_extremes(pos, np.array([q, -q]), np.array([h, h]), np.array([0, 1]))
+    assert float(hi) == pytest.approx(q * shell, rel=1e-3) and float(lo) < 0 < float(hi)
+    hi1, _ = dg.charge_density_extremes(pos[:1], np.array([q]), np.array([h]), np.array([0]))
+    assert float(hi1) == pytest.approx(float(hi), rel=1e-12)
+
+
+@pytest.fixture(scope="module")
+def summary_file(tmp_path_factory, scene):
+    """An H5MD file of the default scene's initial particles moving at their drift velocity
+    (v = sign(Q) mu E, E as the step evaluates it), plus balanced, steady observables."""
+    from jaxspark import io as jio
+    from jaxspark.step import environment, make_step
+    from jaxspark.toml_scene import dump_toml
+
+    st = scene.initial_state()
+    params = scene.default_params()
+    env = jax.jit(environment, static_argnums=0)(scene, st, params, make_step(scene).neighbors(st))
+    mu = scene.species[0].transport.mobility
+    v = np.sign(np.asarray(st.counts))[:, None] * mu * np.asarray(env.E)
+    st0 = st
+    q0 = units.ELEMENTARY_CHARGE * np.asarray(st.counts)
+    st = st._replace(velocities=jnp.asarray(v), step=jnp.asarray(20, st.step.dtype),
+                     time=jnp.asarray(2e-8, st.time.dtype))
+    path = str(tmp_path_factory.mktemp("summary") / "run.h5")
+    toml = dump_toml({"scene": "leader-tip", "resolved": scene.to_dict()})
+    w = jio.H5MDWriter(path, n_particles=46, geometry="axisym", species_names=("net",),
+                       charge_numbers=(1.0,), scene_toml=toml)
+    t = np.arange(1, 21) * 1e-9
+    w.append_observable_series({"time": t, "step": np.arange(1, 21), "power": np.full(20, 5.0),
+                                "collisional_loss": np.full(20, 4.99),
+                                "mean_velocity": np.tile([300.0, 90.0], (20, 1)),
+                                "ledger_residual": np.full(20, 1e-20),
+                                "ledger_scale": np.full(20, 1e-4),
+                                "charge": np.full((20, 1), float(np.sum(q0))),
+                                "outflow_charge": np.zeros((20, 1)),
+                                "chemistry_counts": np.zeros((20, 1))})
+    w.append(st0)
+    w.append(st)
+    w.set_run_info(stop_reason="steady_state: test", wall_time_s=1.0, completed=True)
+    w.close()
+    q = units.ELEMENTARY_CHARGE * np.asarray(st.counts)
+    return path, q, v, np.asarray(env.E), np.asarray(st.positions), np.asarray(st.h)
+
+
+def test_summary_reproduces_the_step_field_and_the_centre_definition(summary_file):
+    from jaxspark import diagnostics as dg
+    from jaxspark import io as jio
+
+    path, q, v, e, pos, h = summary_file
+    s = dg.summary(jio.read_h5md(path))
+    pk = q * np.sum(v * e, axis=1)  # W, with the step's own field
+    assert s["particle_power_W"] == pytest.approx(float(pk.sum()), rel=1e-9)
+    dens = float(dg.centre_power_density(pos, pk, h, radius=dg.CENTRE_RADIUS))
+    assert s["centre_power_density_W_cm3"] == pytest.approx(dens * 1e-6, rel=1e-9)
+    assert s["centre_power_density_erg_s_cm3"] == pytest.approx(dens * 1e-6 * 1e7, rel=1e-12)
+    assert s["centre"]["radius_m"] == 0.01 and s["centre"]["center_m"] == [0.0, 0.0]
+    assert s["max_charge_density_C_m3"] > 0 > s["min_charge_density_C_m3"]
+    assert s["max_charge_density_statC_cm3"] == pytest.approx(
+        s["max_charge_density_C_m3"] * 1e-6 / units.STATCOULOMB, rel=1e-12)
+    ss = s["steady_state"]
+    assert ss["a_held"] and ss["b_held"] and ss["a_power_imbalance"] == pytest.approx(0.002)
+
+
+def test_cli_summary_prints_every_issue_quantity(summary_file, capsys):
+    import json
+
+    from jaxspark.cli import main
+
+    path = summary_file[0]
+    assert main(["summary", path]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("total_power_W", "total_power_erg_s", "centre_power_density_W_cm3",
+                "centre_power_density_erg_s_cm3", "max_speed_cm_s", "max_charge_density_C_m3",
+                "mean_steps_per_particle", "stop_reason", "wall_time_s", "energy_ledger",
+                "steady_state"):
+        assert key in out, key
+    assert out["total_power_W"] == pytest.approx(5.0) and out["total_power_erg_s"] == pytest.approx(5e7)
+    assert out["max_speed_cm_s"] == pytest.approx(
+        100 * float(np.max(np.linalg.norm(summary_file[2], axis=1))), rel=1e-12)
+    assert out["stop_reason"] == "steady_state: test" and "diagnostics_error" not in out
+    assert out["energy_ledger"]["relative_residual"] == pytest.approx(1e-16)
+    assert out["charge_ledger"]["relative_residual"] < 1e-12
+    assert out["mean_steps_per_particle"] == 20.0

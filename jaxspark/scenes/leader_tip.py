@@ -77,20 +77,66 @@ coefficients at the gas density N (``jaxspark.chemistry.air.morrow_lowke``).
    seed; :func:`state_and_params` gives the state and refitted charge for any other key.
 
 Two models (``model``): ``"net"`` -- the paper's one species of net-charge particles (signed
-counts of elementary charges; default, n = 46), drifting with the positive-ion mobility
-(Morrow-Lowke 2.34 cm^2/(V s) at N0, scaled N0/N; the net charge is carried by ions once the
-electrons have attached); ``"multi"`` -- electrons, positive and negative ions with the
-Morrow-Lowke mechanism ("air_morrow_lowke"), n particles split between the species in
-proportion to their total numbers.
+counts of elementary charges; default, n = 46); ``"multi"`` -- electrons, positive and negative
+ions with the Morrow-Lowke mechanism ("air_morrow_lowke"), n particles split between the species
+in proportion to their total numbers.
 
-Steady state (PAPER.md 3.2): the run stops when over a trailing window (a) the power the charged
-particles draw from the field and their collisional loss agree within ``power_rtol`` and (b) the
-whole-system mean particle speed changes by less than ``velocity_rtol`` (relative);
-:class:`SteadyState` holds the settings, :func:`steady_state_reached` evaluates them.
+How the net-charge particles move (PAPER.md 3.2, eqs. 2-3; session-2 review)
+----------------------------------------------------------------------------
+9. Momentum (eq. 2). The paper gives a model particle the mass M_k = m_i Q_k / e_i, so a
+   net-charge particle has the charge-to-mass ratio of the species that carries the net charge.
+   Once the electrons have attached (inside 10 cm, item 5) that is the ions: m_i = 28.85 u
+   (lumped N2+/O2+). ``motion="momentum"`` (default) integrates eq. 2 with drag to the gas at
+   rest, M dv/dt = Q E - M nu v, exactly over each step (``jaxspark.transport.
+   exact_drag_update``), nu = e / (m_i mu_+) = 1.4e10 1/s from the Morrow-Lowke positive-ion
+   mobility mu_+ = 2.34 cm^2/(V s) x N0/N (negative net charge moves the other way at the same
+   mobility: O2- has 1.86-2.7, a 20 % difference we do not resolve in one species). Inertia
+   relaxes in 1/nu = 70 ps << the 1 ns step, so the particles move at the ion drift speed
+   mu_+ |E| <= 3.6e5 cm/s (at the tip surface field); ``motion="drift"`` is that local-field
+   limit directly. Neither can reach the paper's 4.6e8 cm/s, an ionisation-front speed
+   (air.md section 5), not a drift speed of anything in air.
+10. Energy (eq. 3). ``Scene.energy`` is on: each particle's ion temperature obeys
+    (3/2) k |c| dT/dt = H - |c| nu' k (T - T_gas) with H the drag (Joule) heating and
+    nu' = 3 e / (M_g mu_+) = 4.2e10 1/s (M_g = 28.96 u, dry air): the value for which the
+    steady state is Wannier's ion temperature (3/2) k (T - T_gas) = M_g v_d^2 / 2
+    (:func:`ion_energy_exchange_frequency`; tested). Before session 2 the scene ran without the
+    energy equation, where the step hands all Joule heat to the gas at once: the collisional
+    loss equalled the field power at every step and criterion (a) held *by construction*
+    (the summary showed a balance of exactly 0). Now the loss lags the heating by the thermal
+    relaxation time (2 nu'/3)^-1 = 36 ps and (a) holds *by physics*, once the ion temperatures
+    are steady (in the default run the first 1 ns step is 7 % out of balance, the second
+    0.4 %, later ones < 0.01 %). The "multi" model keeps the local-field approximation (no energy equation:
+    there (a) holds by construction and (b) decides). The Joule heating of the net model counts
+    only the net charge: where positive and negative ions overlap it underestimates the
+    conduction current e (n+ mu+ + n- mu-) E; in the initial zone they barely overlap (item 5).
+
+Steady state (PAPER.md 3.2): the run stops when over a trailing window (``steady_window``,
+10 ns) (a) the power the charged particles draw from the field and their collisional loss agree
+within ``power_rtol`` (5 %) and (b) the magnitude of the whole-system mean particle velocity
+changes by less than ``velocity_rtol`` (2 %, (max - min) / mean over the window); otherwise at
+t_end. :class:`SteadyState` holds the settings, :func:`steady_state_reached` evaluates them,
+:func:`steady_state_stop` is the run's stop criterion (``LeaderTipInitial.make_stop``; ``jaxspark
+run`` uses it; the stop reason names both criteria with their values). The step is bounded by
+``dt_max`` = steady_window / 10 = 1 ns (no physical limiter binds: CFL h/v >= 10 ns at the
+tip's surface field, dielectric relaxation eps0 / (|rho_q| mu) >= 185 ns at the largest initial
+charge density). The net model checks that at build time (both >= 10 dt_max) and then fixes the
+step at dt_max (``Solver.dt_fixed``): the same steps as the adaptive control (checked: the
+default run's window power, 478.3914847399637 W, to all 16 digits), without the SPH
+neighbour list that only the dielectric limiter needs -- whose single cutoff (2 max h, from
+the sparsest outer particle) would make it all-pairs for n >= 5000. The fixed step is valid
+while the ions move little (0.5 mm in 125 ns); for much longer runs set ``dt_max`` near those
+times, which keeps the adaptive step. Observables are recorded every step and the criteria
+checked every 10 steps. What stops the default run: both criteria at t = 20 ns, the first
+check whose record spans a full window (the ions cross the avalanche zone in ~ 5 us, so in 10 ns their mean
+velocity changes ~ 0.5 %); the paper's run went on to 125 ns (~ 160 steps). Criterion (b) over
+a 10 ns window is therefore a weak test for a system that evolves on microseconds: it says the
+fast transients (inertia 70 ps, ion heating 36 ps) are over, not that the zone has stopped
+evolving. Use ``--set steady_window=...`` or ``--t-end`` for longer runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -123,6 +169,8 @@ __all__ = [
     "SteadyStateCheck",
     "steady_state_reached",
     "steady_state_settings",
+    "steady_state_stop",
+    "ion_energy_exchange_frequency",
     "leader_tip",
     "state_and_params",
     "DOMAIN",
@@ -140,6 +188,7 @@ N_DEFAULT = 46  # model particles (PAPER.md 3.3, Fig. 3)
 _MU_POS_N0 = 2.34e-4  # m^2/(V s)
 _N0_ML = 2.5e25  # m^-3
 _ION_MASS = 28.85 * units.AMU  # kg: lumped N2+/O2+ (as jaxspark.chemistry.mechanisms "M+", "net")
+_GAS_MASS = 28.96 * units.AMU  # kg: mean molecular mass of dry air (78 % N2, 21 % O2, 1 % Ar)
 
 
 def _err(name, value, expected) -> ValueError:
@@ -648,10 +697,12 @@ class SteadyStateCheck(NamedTuple):
 
 
 def steady_state_reached(observables, settings: SteadyState = SteadyState(), *,
-                         valid=None) -> SteadyStateCheck:
+                         valid=None, xp=jnp) -> SteadyStateCheck:
     """Evaluate :class:`SteadyState` on observables series (dict of (T,) arrays: time, power,
     loss, speed). ``valid`` (T,) bool masks unrecorded slots of a fixed-size buffer. Pure jnp:
-    works on host arrays and under jit."""
+    works on host arrays and under jit; ``xp=numpy`` evaluates the same expressions on the host
+    (no dispatch or compilation: the run's stop criterion)."""
+    jnp = xp  # noqa: F811 -- the array module of every expression below
     for k in (settings.time_key, settings.power_key, settings.loss_key, settings.velocity_key):
         if k not in observables:
             raise ValueError(f"observables: missing series {k!r} (have {sorted(observables)})")
@@ -677,6 +728,34 @@ def steady_state_reached(observables, settings: SteadyState = SteadyState(), *,
     vs = covered & (dv <= settings.velocity_rtol)
     return SteadyStateCheck(reached=pb & vs, power_balanced=pb, velocity_steady=vs,
                             power_imbalance=imb_max, velocity_change=dv, covered=covered)
+
+
+def steady_state_stop(settings: SteadyState = SteadyState()):
+    """A stop criterion for :func:`jaxspark.run.iterate` / :func:`jaxspark.run.simulate`
+    (``stop=``): a host callable ``(state, observables) -> reason or None`` that appends each
+    chunk's observables rows to its own record and returns a reason string naming both
+    criteria and their window values once :func:`steady_state_reached` holds (both (a) and (b));
+    None otherwise (the run then goes on to t_end). Stateful: make one per run."""
+    keys = (settings.time_key, settings.power_key, settings.loss_key, settings.velocity_key)
+    record: dict = {k: [] for k in keys}
+
+    def stop(state, observables) -> Optional[str]:  # noqa: ARG001 -- the state is not needed
+        if any(k not in observables for k in keys):
+            return None
+        for k in keys:
+            record[k].append(np.asarray(jax.device_get(observables[k]), dtype=float))
+        series = {k: np.concatenate(v, axis=0) for k, v in record.items()}
+        if series[settings.time_key].shape[0] < 2:
+            return None
+        chk = steady_state_reached(series, settings, xp=np)
+        if not bool(chk.reached):
+            return None
+        return (f"steady_state: (a) power balance |P_field - P_loss|/P_field = "
+                f"{float(chk.power_imbalance):.3g} <= {settings.power_rtol:g} and (b) mean-velocity "
+                f"change {float(chk.velocity_change):.3g} <= {settings.velocity_rtol:g} over the "
+                f"last {settings.window:g} s")
+
+    return stop
 
 
 def steady_state_settings(scene: Scene) -> Optional[SteadyState]:
@@ -707,6 +786,11 @@ class LeaderTipInitial:
     steady_state: SteadyState = field(default_factory=SteadyState)
     fitted_charge: float = 0.0
     fit_rel_rms: float = 0.0
+
+    def make_stop(self):
+        """A fresh steady-state stop criterion for a run of this scene
+        (:func:`steady_state_stop`; the CLI's ``jaxspark run`` uses it)."""
+        return steady_state_stop(self.steady_state)
 
     def sample(self, key) -> ParticleSample:
         return sample_particles(key, avalanche_zone(self.physics), self.n, model=self.model,
@@ -745,11 +829,23 @@ def state_and_params(scene: Scene, key, params=None):
     return state, params
 
 
-def _species(model: str, gas_density: float) -> tuple:
+def ion_energy_exchange_frequency(mobility: float, gas_mass: float = _GAS_MASS) -> float:
+    """nu' = 3 e / (M_g mu) [1/s]: the energy-exchange frequency that makes eq. 3's steady
+    state, e E v_d = nu' k_B (T - T_gas) with v_d = mu E, give Wannier's ion temperature
+    (3/2) k_B (T - T_gas) = (1/2) M_g v_d^2 (M_g: the neutral's mass; Wannier 1953, the
+    momentum-transfer theory of ions drifting in a gas). mobility mu [m^2/(V s)], M_g [kg]."""
+    if not (mobility > 0) or not (gas_mass > 0):
+        raise _err("mobility", mobility, "a mobility > 0 in m^2/(V s) and a gas mass > 0 in kg")
+    return 3.0 * units.ELEMENTARY_CHARGE / (gas_mass * mobility)
+
+
+def _species(model: str, gas_density: float, motion: str = "momentum") -> tuple:
     mu_pos = _MU_POS_N0 * _N0_ML / gas_density
     if model == "net":
         return (ParticleSpecies("net", charge_number=1, mass=_ION_MASS,
-                                transport=Transport(motion="drift", mobility=mu_pos),
+                                transport=Transport(
+                                    motion=motion, mobility=mu_pos,
+                                    energy_exchange_frequency=ion_energy_exchange_frequency(mu_pos)),
                                 signed_counts=True),)
     return (
         ParticleSpecies("e", charge_number=-1, mass=units.ELECTRON_MASS,
@@ -777,16 +873,21 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
                weight: str = "charged", exact_charge: bool = True, screening: bool = True,
                softening: float = 0.0, field_kernel: str = "cubic", field_method: str = "auto",
                power_rtol: float = 0.05, velocity_rtol: float = 0.02,
-               steady_window: float = 1.0e-8, dt_max: float = 0.0) -> Scene:
+               steady_window: float = 1.0e-8, dt_max: float = 0.0,
+               motion: str = "momentum") -> Scene:
     """Leader tip in air (the paper's case): negative tip charge, derived avalanche zone, n = 46.
 
     dt_max [s]: upper bound on the time step; 0 (default) means steady_window / 10, so the
     steady-state test (power balance held over ``steady_window``) sees at least ten steps per
     window. Without it no physical limiter binds for ion-speed net-charge particles and a
     125 ns run would be a single step.
+    motion (net model): "momentum" (default; eq. 2 with the ion mass and drag, plus the energy
+    equation eq. 3) or "drift" (the local-field limit of eq. 2; with the energy equation).
     """
     if model not in ("net", "multi"):
         raise _err("model", model, "'net' (one net-charge species) or 'multi' (e, M+, M-)")
+    if motion not in ("momentum", "drift"):
+        raise _err("motion", motion, "'momentum' (eq. 2 with inertia and drag) or 'drift'")
     physics = TipPhysics(tip_potential=float(tip_potential), tip_max_field=float(tip_max_field),
                          seed_density=float(seed_density), raether_meek=float(raether_meek),
                          screening=bool(screening))
@@ -802,6 +903,18 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
     init = LeaderTipInitial(n=int(n), model=model, weight=weight, exact_charge=bool(exact_charge),
                             physics=physics, h_eta=solver.h_eta, steady_state=steady)
     sample = init.sample(jax.random.PRNGKey(int(seed)))
+    if model == "net":
+        # No limiter can bind below dt_max here: the dielectric relaxation time of the largest
+        # initial charge density and the CFL time of the smallest particle at the ion drift
+        # speed in the tip's surface field are both >= 10 dt_max (checked). The step is then
+        # fixed at dt_max, which needs no SPH neighbour list: its one cutoff (2 max h, set by
+        # the sparsest outer particle, h ~ 4-7 cm) makes it all-pairs, 25e6 pairs at n = 5000
+        # (killed for memory) and 96 GB at n = 1e4 on this project's 2-core machine.
+        mu = _MU_POS_N0 * _N0_ML / physics.gas_density
+        tau_dielectric = units.EPS0 / (float(np.max(np.abs(zone.rho_q))) * mu)
+        t_cfl = float(np.min(np.asarray(sample.h))) / (mu * physics.tip_max_field)
+        if solver.dt_max <= 0.1 * min(tau_dielectric, t_cfl):
+            solver = dataclasses.replace(solver, dt_fixed=solver.dt_max)
     tip_soft = 0.1 * zone.tip_radius
     fit = fit_central_charge(zone, sample.positions, sample.charges, sample.h,
                              softening=solver.softening, kernel=solver.field_kernel,
@@ -813,11 +926,14 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
         name="leader-tip",
         geometry="axisym",
         domain=DOMAIN,
-        species=_species(model, physics.gas_density),
+        species=_species(model, physics.gas_density, motion),
         initial=init,
         gas=gas,
         external=ExternalField.point_charge(fit.charge, TIP_POSITION, softening=tip_soft),
         space_charge=True,
+        energy=model == "net",  # multi: local-field approximation (Joule heat to the gas)
+        observe_every=1,  # one observables row per step: the steady-state window sees each
+        chunk_steps=10,  # stop criteria checked (and frames written) every 10 steps
         chemistry="air_morrow_lowke" if model == "multi" else None,  # net: no reactions change it
         solver=solver,
         t_end=float(t_end),
