@@ -99,6 +99,7 @@ def init_carry(scene: Scene, state: State) -> dict:
     carry["stored0"] = dg.stored_energy(scene, state)
     carry.update(_no_fault(state))
     carry["charge0"] = dg.total_charge(scene, state)
+    carry["field_overflow"] = jnp.asarray(False)
     return carry
 
 
@@ -241,6 +242,12 @@ def _scan_steps(scene: Scene, state, params, nbrs, carry, t_stop, step_stop, n_b
         bad, q, p = _first_fault(state, new)
         bad = jax.lax.stop_gradient(bad & run)
         carry = dict(carry)
+        # a tree-list overflow (NaN field) also freezes the run; the host grows the lists and
+        # recomputes the chunk (see iterate)
+        ovf = jax.lax.stop_gradient(jnp.asarray(info.field_overflow) & run)
+        if "field_overflow" in carry:
+            carry["field_overflow"] = carry["field_overflow"] | ovf
+        bad = bad | ovf
         carry["fault_step"] = jnp.where(bad, state.step.astype(jnp.int32), carry["fault_step"])
         carry["fault_quantity"] = jnp.where(bad, q, carry["fault_quantity"])
         carry["fault_particle"] = jnp.where(bad, p, carry["fault_particle"])
@@ -300,6 +307,33 @@ def _host_ints(x) -> np.ndarray:
         return np.asarray(jax.device_get(x))
     except jax.errors.TracerArrayConversionError:
         return np.array([int(v) for v in x])
+
+
+def _field_overflowed(carry) -> bool:
+    f = carry.get("field_overflow") if isinstance(carry, dict) else None
+    if f is None:
+        return False
+    try:
+        return bool(f)
+    except jax.errors.ConcretizationTypeError:  # traced by grad: primal not available
+        return False
+
+
+def grow_tree_capacity(scene: Scene, state: State) -> Scene:
+    """``scene`` with Solver.tree_capacity enlarged after an overflow: at least what the tree
+    needs at ``state`` (a concrete evaluation grows its lists until they fit), and twice the
+    old lists level by level (later states of the chunk needed more). Host function."""
+    from .field.tree import TreeCapacity, tree_electric_field
+    from .step import self_field_arguments
+
+    kw = self_field_arguments(scene, jax.lax.stop_gradient(state))
+    _, info = tree_electric_field(**kw, theta=scene.solver.theta, return_info=True)
+    fit = info.capacity
+    cur = scene.solver.tree_capacity or fit
+    far = tuple(int(min(4**l, 2 * max(a, b))) for l, (a, b) in enumerate(zip(fit.far, cur.far)))
+    near = tuple(int(min(4**l, 2 * max(a, b))) for l, (a, b) in enumerate(zip(fit.near, cur.near)))
+    solver = dataclasses.replace(scene.solver, tree_capacity=TreeCapacity(far, near))
+    return dataclasses.replace(scene, solver=solver)
 
 
 def _no_initial(scene, key):  # pragma: no cover - never called: the driver has its state
@@ -376,6 +410,18 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         tries = 0
         while True:
             (new, nbrs_new, carry_new), obs = fn(state, dyn_params, nbrs, carry, t_stop, step_stop)
+            if _field_overflowed(carry_new):
+                tries += 1
+                if tries > max_reallocations:
+                    raise RuntimeError(f"tree interaction lists still overflow after {tries} "
+                                       f"enlargements (step {int(state.step)})")
+                dyn = grow_tree_capacity(dyn, state)
+                _log.info("tree interaction lists overflowed in the chunk from step %d: enlarged "
+                          "to far %s near %s, chunk recomputed", int(state.step),
+                          dyn.solver.tree_capacity.far, dyn.solver.tree_capacity.near)
+                stepper = make_step(dyn)
+                fn = _compiled_chunk(dyn, n_blocks, k)
+                continue
             if not _overflow(nbrs_new):
                 break
             tries += 1

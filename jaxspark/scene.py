@@ -320,7 +320,9 @@ class Solver:
     the support is not made); limit_chemistry: include the chemistry time-step limit;
     smoothing: the paper's SPH smoothing of velocity and field;
     dt_fixed: a fixed time step [s] (no limiters; used for gradients and stability studies);
-    dt_max: an upper bound [s]; safety: :class:`Safety`.
+    dt_max: an upper bound [s]; safety: :class:`Safety`; tree_capacity: static interaction-list
+    sizes of the tree field (a ``jaxspark.field.tree.TreeCapacity``; None: the default for
+    theta). The driver grows it automatically when a chunk's tree lists overflow.
     """
 
     field_method: str = "direct"
@@ -345,8 +347,13 @@ class Solver:
     dt_fixed: Optional[float] = None
     dt_max: float = math.inf
     safety: Safety = field(default_factory=Safety)
+    tree_capacity: Optional[Any] = None
 
     def __post_init__(self):
+        if self.tree_capacity is not None and not (hasattr(self.tree_capacity, "far")
+                                                   and hasattr(self.tree_capacity, "near")):
+            raise _err("Solver.tree_capacity", self.tree_capacity,
+                       "None or a jaxspark.field.tree.TreeCapacity")
         if self.field_method not in FIELD_METHODS:
             raise _err("Solver.field_method", self.field_method, f"one of {FIELD_METHODS}")
         if self.field_kernel not in FIELD_KERNELS:

@@ -67,7 +67,9 @@ class StepInfo(NamedTuple):
     pressure_work; count_energy: energy carried by count changes (chemistry, diffusion);
     smoothing_energy: kinetic energy change by the SPH velocity smoothing; outflow_energy;
     outflow_charge (S,), outflow_counts (S,), chemistry_counts (S,) count change by chemistry;
-    overflow (bool): the neighbour list overflowed (the step must be recomputed).
+    overflow (bool): the neighbour list overflowed (the step must be recomputed);
+    field_overflow (bool): the tree field's interaction lists overflowed (its field is NaN; the
+    driver grows Solver.tree_capacity and recomputes the chunk).
     """
 
     dt: jax.Array
@@ -84,6 +86,7 @@ class StepInfo(NamedTuple):
     outflow_counts: jax.Array
     chemistry_counts: jax.Array
     overflow: jax.Array
+    field_overflow: Any = False
 
 
 class Env(NamedTuple):
@@ -93,7 +96,8 @@ class Env(NamedTuple):
     number_density (N,) model-particle density of the particle's own species N_k [m^-d_k];
     volume (N,) V_k = 1/N_k (ones when the scene needs no SPH); densities (N, S) entity density
     of every species at the particle [m^-3] (own column = counts_k / V_k); rate_dielectric (N,)
-    sigma_k/eps0 (drift) + omega_p^2/max(nu, omega_p) (momentum) [1/s]; nbrs: neighbour list.
+    sigma_k/eps0 (drift) + omega_p^2/max(nu, omega_p) (momentum) [1/s]; nbrs: neighbour list;
+    field_overflow: the tree field's lists overflowed (bool; False for the direct sum).
     """
 
     E: jax.Array
@@ -103,6 +107,7 @@ class Env(NamedTuple):
     densities: jax.Array
     rate_dielectric: jax.Array
     nbrs: Any
+    field_overflow: Any = False
 
 
 class Stepper(NamedTuple):
@@ -200,17 +205,39 @@ def _external_field(scene: Scene, params):
     return None
 
 
+def field_method(scene: Scene, n: int) -> str:
+    """The field method the step uses for n particles: "direct" or "tree" ("auto" resolved by
+    the measured crossover, jaxspark.field.tree.choose_method)."""
+    m = scene.solver.field_method
+    if m == "auto":
+        from .field.tree import choose_method
+
+        m = choose_method(int(n), scene.geometry)
+    return m
+
+
+def self_field_arguments(scene: Scene, state: State) -> dict:
+    """Keyword arguments of the particles' own field as the step evaluates it (positions,
+    charges [C], geometry, softening [m], kernel, h [m], mask; plus theta for the tree)."""
+    sv = scene.solver
+    kernel = sv.field_kernel
+    return dict(positions=state.positions, charges=particle_charges(scene, state),
+                geometry=scene.geometry, softening=sv.softening, kernel=kernel,
+                h=state.h if kernel is not None else None, mask=state.alive)
+
+
 def _self_field(scene: Scene, state: State, params):
+    """(E (N, d) V/m, tree-overflow flag) of the particles' own field."""
     from .field import electric_field
 
-    sv = scene.solver
-    q = particle_charges(scene, state)
-    kernel = sv.field_kernel
-    return electric_field(
-        state.positions, q, geometry=scene.geometry,
-        softening=sv.softening, kernel=kernel, h=state.h if kernel is not None else None,
-        method=sv.field_method, theta=sv.theta, mask=state.alive,
-    )
+    kw = self_field_arguments(scene, state)
+    if field_method(scene, state.positions.shape[0]) == "tree":
+        from .field.tree import tree_electric_field
+
+        E, info = tree_electric_field(**kw, theta=scene.solver.theta,
+                                      capacity=scene.solver.tree_capacity, return_info=True)
+        return E, info.overflow
+    return electric_field(**kw, method="direct"), jnp.asarray(False)
 
 
 # =============================================================================================
@@ -256,10 +283,12 @@ def environment(scene: Scene, state: State, params, nbrs) -> Env:
 
     # --- field -------------------------------------------------------------------------------
     E = jnp.zeros((n, d), dtype)
+    field_overflow = jnp.asarray(False)
     if scene.space_charge:
         # named so a checkpointed rollout can keep it (policy SAVE_FIELD) instead of
         # recomputing the O(n^2) sum when it rematerialises the step in the backward pass
-        E = E + checkpoint_name(_self_field(scene, state, params), "self_field")
+        E_self, field_overflow = _self_field(scene, state, params)
+        E = E + checkpoint_name(E_self, "self_field")
     ext = _external_field(scene, params)
     if ext is not None:
         E = E + ext.field(state.positions, scene.geometry)
@@ -290,7 +319,7 @@ def environment(scene: Scene, state: State, params, nbrs) -> Env:
                 nu = tr.species_collision_frequency(scene, params, idx, E_abs, N_gas)
                 wp2 = ni * qe * qe / (EPS0 * sp.mass)
                 rate = rate + wp2 / jnp.maximum(nu, jnp.sqrt(wp2))
-    return Env(E, E_abs, own_N, volume, densities, rate, nbrs)
+    return Env(E, E_abs, own_N, volume, densities, rate, nbrs, field_overflow)
 
 
 def _norm(v):
@@ -720,7 +749,7 @@ def _stage(scene, state, env, params, tau, nbrs):
         nbrs = _maybe_update(scene, nbrs, half.positions, half.alive)
         env = environment(scene, half, params, nbrs)
     new, ledger = transport_stage(scene, state, env, params, tau)
-    return new, ledger, nbrs
+    return new, ledger, nbrs, env.field_overflow
 
 
 def _reflect_axis(scene, pos):
@@ -764,21 +793,25 @@ def make_step_fn(scene: Scene):
         active = (dt > 0) & (state.time < t_stop)
         dt = jnp.where(active, dt, 0.0)
         if not scene.has_chemistry:
-            new, ledger, nbrs = _stage(scene, state, env0, params, dt, nbrs)
+            new, ledger, nbrs, fo = _stage(scene, state, env0, params, dt, nbrs)
+            field_overflow = env0.field_overflow | fo
         else:
-            s1, l1, nbrs = _stage(scene, state, env0, params, 0.5 * dt, nbrs)
+            s1, l1, nbrs, fo1 = _stage(scene, state, env0, params, 0.5 * dt, nbrs)
             nbrs = _maybe_update(scene, nbrs, s1.positions, s1.alive)
             env1 = environment(scene, s1, params, nbrs)
             s2, l2 = chemistry_stage(scene, s1, env1, params, dt)
             env2 = environment(scene, s2, params, nbrs)
-            new, l3, nbrs = _stage(scene, s2, env2, params, 0.5 * dt, nbrs)
+            new, l3, nbrs, fo3 = _stage(scene, s2, env2, params, 0.5 * dt, nbrs)
             ledger = _add(_add(l1, l2), l3)
+            field_overflow = (env0.field_overflow | fo1 | env1.field_overflow
+                              | env2.field_overflow | fo3)
         new = new._replace(time=jnp.where(active, state.time + dt, state.time),
                            step=state.step + active.astype(state.step.dtype))
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, state)
         ledger = {k: jnp.where(active, v, jnp.zeros_like(v)) for k, v in ledger.items()}
         overflow = jnp.asarray(False) if nbrs is None else _overflowed(nbrs)
-        info = StepInfo(dt=dt, limiter=limiter, dt_limits=limits, overflow=overflow, **ledger)
+        info = StepInfo(dt=dt, limiter=limiter, dt_limits=limits, overflow=overflow,
+                        field_overflow=jnp.asarray(field_overflow), **ledger)
         return new, nbrs, info
 
     return step

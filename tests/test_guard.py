@@ -126,3 +126,29 @@ def test_dynamics_scene_keeps_the_point_charge_field():
     e0 = np.asarray(_external_field(sc, p).field(jnp.asarray(pts), "axisym"))
     e1 = np.asarray(_external_field(dyn, dp).field(jnp.asarray(pts), "axisym"))
     np.testing.assert_allclose(e1, e0, rtol=1e-14)
+
+
+@pytest.mark.slow
+def test_tree_list_overflow_is_grown_and_the_chunk_recomputed():
+    """A tree field whose interaction lists are far too small overflows in the first chunk
+    (its field is NaN under jit); the driver enlarges Solver.tree_capacity, recomputes the chunk,
+    and the run equals one that never overflowed (same tree, lists large enough from the start)."""
+    from jaxspark.field.tree import TreeCapacity, tree_electric_field
+    from jaxspark.step import self_field_arguments
+
+    sc = scenes.get("leader-tip", n=400, field_method="tree")
+    st = sc.initial_state()
+    _, info = tree_electric_field(**self_field_arguments(sc, st), theta=sc.solver.theta,
+                                  return_info=True)
+    fits = info.capacity
+    big = TreeCapacity(tuple(2 * f for f in fits.far), tuple(2 * f for f in fits.near))
+    tiny = TreeCapacity(tuple(max(1, f // 8) for f in fits.far),
+                        tuple(max(1, f // 8) for f in fits.near))
+    with_cap = lambda c: dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, tree_capacity=c))  # noqa: E731
+    ref = jaxspark.simulate(with_cap(big), n_steps=5)
+    res = jaxspark.simulate(with_cap(tiny), n_steps=5)
+    assert int(res.state.step) == 5
+    np.testing.assert_allclose(np.asarray(res.state.positions), np.asarray(ref.state.positions),
+                               rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(np.asarray(res.observables["power"]),
+                               np.asarray(ref.observables["power"]), rtol=1e-10)

@@ -18,44 +18,76 @@ centre s_B) and the target offset v (about the target cell centre t_A):
 with the ring moments M_alpha = sum_j q_j (-u_j)^alpha (in (a, z0)) and local coefficients in
 (r, z) of ``multipole`` (d = 2): moments, M2M, L2L and L2P are shared with the 3-D code, and
 d_t^beta d_s^alpha Phi = (-1)^alpha_z d_r^beta_r d_a^alpha_a d_dz^(beta_z + alpha_z) F.
-The derivatives of F up to order p come from nested forward-mode autodiff of a compact
-arithmetic-geometric-mean evaluation of K (``ring_green``; a ``lax.fori_loop`` keeps the
-differentiated program small). The error per interaction is O(((r_A + r_B)/|t_A - s_B|)^p)
-(measured in tests/test_tree.py).
+The derivatives of F up to order p come from nested forward-mode autodiff (``jax.jacfwd``) of
+``ring_green``, whose K(m) has a custom JVP with the closed-form dK/dm, dG/dm (the AGM loop
+itself is never differentiated). The error per interaction is O(((r_A + r_B)/|t_A - s_B|)^p)
+(measured in tests/test_tree.py). Cost (measured, shared 2-core CPU): order 3 ~10 s CPU to
+compile, order 4 ~32 s, order 5 > 2 min; nested jacfwd builds the full 3^k derivative tensors
+(121 entries at p = 4 for 35 distinct ones), which is what limits the ring M2L's speed.
 """
 
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
 
-from .axisym import agm_iterations
+from . import axisym
 from .multipole import Expansion
 
 __all__ = ["ring_green", "ring_m2l", "ring_table"]
+
+
+# Below m = _M_SMALL the closed-form dG/dm cancels (relative error ~ eps / m per derivative
+# order); there its series (``jaxspark.field.axisym``'s coefficients) is summed instead: 10 terms
+# reach 0.03^10 ~ 6e-16. A short series keeps the nested derivatives (order 4-5) compact.
+_M_SMALL = 0.03
+_N_SMALL = 10
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _kg(m, kc, n_iter: int):
+    """K(m), G(m) = (K - E)/m by the (non-differentiated) AGM of ``jaxspark.field.axisym``."""
+    return axisym._agm_kg(m, kc, n_iter)
+
+
+@_kg.defjvp
+def _kg_jvp(n_iter, primals, tangents):
+    """dK/dm = (K - G)/(2 k'^2), dG/dm = (K - G (1 + k'^2))/(2 m k'^2) (series for small m);
+    the tangent comes from m (k' = sqrt(1 - m) is consistent with it)."""
+    m, kc = primals
+    dm, _ = tangents
+    k, g = _kg(m, kc, n_iter)
+    kc2 = kc * kc
+    big = m > _M_SMALL
+    ms = jnp.where(big, m, 1.0)
+    dg_closed = (k - g * (1.0 + kc2)) / (2.0 * ms * kc2)
+    mm = jnp.where(big, 0.0, m)
+    dg_series = jnp.zeros_like(mm)
+    for c in reversed(axisym._DG_SERIES[:_N_SMALL]):
+        dg_series = dg_series * mm + c
+    return (k, g), ((k - g) / (2.0 * kc2) * dm, jnp.where(big, dg_closed, dg_series) * dm)
 
 
 def ring_green(r, a, dz, lift2=0.0, n_iter: int | None = None):
     """F(r, a, dz) = (2/pi) K(m) / S of a unit ring, lifted by ``lift2`` = e^2 (see module).
 
     The far-field Green's function of the tree (same formula as
-    ``jaxspark.field.axisym.ring_potential`` with form "coulomb" / "plummer"); the AGM runs in a
-    ``lax.fori_loop`` so that nested autodiff stays compact. K = pi / (2 agm(1, k')), k' = D/S.
+    ``jaxspark.field.axisym.ring_potential`` with form "coulomb" / "plummer"), with
+    m = 4 a r / S^2 and k' = D / S from the geometry. K and G = (K - E)/m come from the AGM with
+    a custom JVP (closed-form dK/dm, dG/dm): nested forward mode differentiates a few
+    arithmetic expressions in (K, G), never the AGM loop itself (differentiating the loop to
+    order 4 ran ~5x slower).
     """
     s2 = (r + a) ** 2 + dz * dz + lift2
     d2 = (r - a) ** 2 + dz * dz + lift2
     kc = jnp.sqrt(d2 / s2)
-    n = agm_iterations(jnp.result_type(s2)) if n_iter is None else n_iter
-
-    def step(_, ab):
-        x, y = ab
-        return 0.5 * (x + y), jnp.sqrt(x * y)
-
-    x, _ = jax.lax.fori_loop(0, n, step, (jnp.ones_like(kc), kc))
-    return (2.0 / math.pi) * (0.5 * math.pi / x) / jnp.sqrt(s2)
+    m = 4.0 * a * r / s2
+    n = axisym.agm_iterations(jnp.result_type(s2)) if n_iter is None else n_iter
+    k, _ = _kg(m, kc, n)
+    return (2.0 / math.pi) * k / jnp.sqrt(s2)
 
 
 @lru_cache(maxsize=None)

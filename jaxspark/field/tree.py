@@ -84,19 +84,20 @@ __all__ = [
 
 TREE_GEOMETRIES = ("3d", "axisym")
 
-# Pairs per node the default capacities allow for, as k(theta) = k0 / theta^dim + k1 (fitted to
-# the counts measured on uniform cubes and Plummer spheres, N = 1e3 .. 1e6, with margin; see
-# scripts/bench_tree.py). Far and near lists per level l get min(4^l, ceil(k * 2^l)) slots.
+# Pairs per node the default (traced-mode) capacities allow for, k(theta) = k0 / theta^dim + k1,
+# fitted with margin to counts measured on uniform and Plummer distributions. Far and near lists per level l get min(4^l, ceil(k * 2^l)) slots.
 _DEFAULT_K = {
-    # dim: (far k0, far k1, near k0, near k1)
-    3: (60.0, 40.0, 40.0, 30.0),
-    2: (20.0, 20.0, 14.0, 16.0),
+    # dim: (far k0, far k1, near k0, near k1); measured maxima per node (symmetric lists) at
+    # N = 2e3 .. 2e5, theta = 0.3 .. 1: 3d 558 / 493 at theta 0.5 (Plummer, 2e5), 2d 64 / 61.
+    3: (80.0, 30.0, 70.0, 30.0),
+    2: (20.0, 10.0, 20.0, 10.0),
 }
 
 
 # ------------------------------------------------------------------------------------------------
 # capacities
 # ------------------------------------------------------------------------------------------------
+@jax.tree_util.register_static
 @dataclass(frozen=True)
 class TreeCapacity:
     """Static list sizes: ``far[l]``, ``near[l]`` pair slots at level l = 0 .. n_levels."""
@@ -411,7 +412,7 @@ def _check_theta(theta) -> float:
     return t
 
 
-_DEFAULT_ORDER = {3: 5, 2: 3}
+_DEFAULT_ORDER = {3: 4, 2: 4}
 
 
 def _check_order(order, d):
