@@ -291,8 +291,8 @@ def t_leader(bench: str) -> str:
         return NOT_MEASURED + ": `docs/benchmarks/leader_tip.json` has no results."
     seeds = get(d, "config", "seeds")
     t_end = get(d, "config", "t_end")
-    t_txt = f"t_end = {num(t_end)} s" if t_end is not None else "the scene's t_end"
-    head = f"Mean ± sample std over seeds ({num(seeds)} seeds requested), at the end of the run ({t_txt}).\n\n"
+    t_txt = f"t_end = {num(t_end)} s" if t_end is not None else "steady state or the scene's t_end"
+    head = f"Mean ± sample std over seeds (n = runs completed), at the end of the run ({t_txt}).\n\n"
     return head + table(["quantity", "paper (n = 46)"] + [f"n = {n}" for n in ns], rows) + "\n\n" + \
         machine_note(d, "leader_tip.json")
 
