@@ -154,8 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", metavar="DIR", required=True, help="output directory")
 
     c = sub.add_parser("calibrate", help="fit parameters to reference data (jaxspark.calibrate)",
-                       description="Calibrate scene parameters against reference data. "
-                       "NOT IMPLEMENTED YET: exits with code 2.")
+                       description="Calibrate scene parameters against reference data "
+                       "(a TOML config: scene, data, params to fit, optimizer; see "
+                       "examples/calibrate_avalanche.toml). Writes the loss and parameter "
+                       "history and the fitted params with uncertainties to HDF5.")
     c.add_argument("config", metavar="CONFIG.toml")
     return p
 
