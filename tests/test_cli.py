@@ -154,6 +154,10 @@ def fake_main(argv):
 
 @pytest.fixture
 def fakes(monkeypatch):
+    # the summary's diagnostics import jaxspark.scenes.leader_tip: load the real one before the
+    # registry is replaced by the stand-in (else this file fails when run on its own)
+    import jaxspark.scenes.leader_tip  # noqa: F401
+
     run = types.ModuleType("jaxspark.run")
     run.iterate = _iterate
     monkeypatch.setitem(sys.modules, "jaxspark.scenes", _fake_scenes_module())
