@@ -251,22 +251,9 @@ def run_data(traj, frame: int = -1) -> dict[str, Any]:
 def _field_strength(d: dict) -> np.ndarray:
     """|E| at the particles: the stored field if the file has one, else the particles' field
     (jaxspark.field.electric_field with the run's softening/kernel) plus the tip's."""
-    if d["field"] is not None:
-        return np.sqrt(np.sum(d["field"] ** 2, axis=1))
-    import jax.numpy as jnp
+    from .diagnostics import _field_vectors
 
-    from .field import electric_field
-
-    e = np.asarray(electric_field(jnp.asarray(d["positions"]), jnp.asarray(d["charges"]),
-                                  geometry=d["geometry"], softening=d["softening"],
-                                  kernel=d["kernel"],
-                                  h=None if d["kernel"] is None else jnp.asarray(d["h"]),
-                                  mask=jnp.asarray(d["alive"])), dtype=float)
-    if d["tip"] is not None and d["geometry"] == "axisym":
-        from .scenes.leader_tip import tip_unit_field
-
-        e = e + d["tip"]["charge"] * np.asarray(
-            tip_unit_field(jnp.asarray(d["positions"]), d["tip"]["z"], d["tip"]["softening"]))
+    e = _field_vectors(d)
     return np.sqrt(np.sum(e * e, axis=1))
 
 

@@ -16,11 +16,9 @@ docs/figures/ensemble_throughput.png.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import math
 import os
-import platform
 import sys
 import time
 
@@ -35,12 +33,7 @@ OUT_JSON = os.path.join(ROOT, "docs", "benchmarks", "ensemble.json")
 FIG = os.path.join(ROOT, "docs", "figures", "ensemble_throughput.png")
 
 
-def machine() -> dict:
-    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-            "load_average": list(os.getloadavg()),
-            "date": datetime.datetime.now().isoformat(timespec="seconds")}
+from bench_grad import machine  # noqa: E402  (same machine record as the gradient benchmark)
 
 
 def best_of(fn, repeat=2):

@@ -13,7 +13,7 @@ import pytest
 
 from jaxspark import io
 
-ARGS = ["run", "gaussian-drift", "--set", "n_per_axis=7", "--n-steps", "60", "--frame-every", "2",
+ARGS = ["run", "gaussian-drift", "--set", "n_per_axis=7", "--n-steps", "400", "--frame-every", "2",
         "--no-progress"]
 
 
@@ -43,8 +43,9 @@ def test_sigkill_real_run_then_resume_is_bit_identical(tmp_path):
     victim.send_signal(signal.SIGKILL)
     victim.wait()
     assert ref.wait(timeout=600) == 0, ref.stderr.read()
-    if finished_early:
-        pytest.skip("the run finished before it could be killed (machine too fast for this size)")
+    # 400 steps with a checkpoint (fsync) every 2 leave ample time to kill after step 10; a run
+    # that finished anyway would not test the resume, so that is a failure, not a skip
+    assert not finished_early, "the run finished before it could be killed"
     killed = io.read_h5md(str(out))  # the file left by SIGKILL opens
     last_ckpt = int(io.load_checkpoint(ckpt).state.step)
     assert int(killed.step[-1]) >= last_ckpt
@@ -52,6 +53,6 @@ def test_sigkill_real_run_then_resume_is_bit_identical(tmp_path):
     res = _cli(["run", "--resume", str(out), "--no-progress"])
     assert res.wait(timeout=600) == 0, res.stderr.read()
     a, b = io.read_h5md(str(ref_out)), io.read_h5md(str(out))
-    assert int(a.step[-1]) == int(b.step[-1]) == 60
+    assert int(a.step[-1]) == int(b.step[-1]) == 400
     for name in ("position", "velocity", "charge"):
         np.testing.assert_array_equal(a.particles[name][-1], b.particles[name][-1])
