@@ -298,6 +298,8 @@ def main(argv=None) -> int:
         out["timings"] = old["timings"]
     if args.merge and "results" in old:
         results.update({k: v for k, v in old["results"].items()})  # n run now: replaced below
+        for k, v in old.get("config", {}).items():  # keep notes such as study_parts
+            out["config"].setdefault(k, v)
         out["config"]["parts"] = old.get("config", {}).get("parts", []) + [
             {"n": args.n, "seeds": args.seeds, "max_seeds": caps, "budget_s": args.budget_s,
              "date": out["machine"]["date"]}]
