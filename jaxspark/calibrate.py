@@ -45,9 +45,11 @@ History: loss, gradient and parameters of every iteration and the result go to a
 
 Gradients through long rollouts: ``checkpoint="step"`` (``jax.checkpoint`` on every step:
 memory ~ one state per step) or ``"sqrt"`` (blocks of ~sqrt(T) steps checkpointed again:
-memory ~ 2 sqrt(T) states for ~2x the forward work); ``gradient_window=W`` cuts the gradient
-every W steps (truncated back-propagation: the loss is unchanged, the gradient ignores the
-influence of states more than W steps back -- the remedy when gradients explode on chaotic
+memory ~ 2 sqrt(T) states for ~2x the forward work; for small scenes, where sqrt(T) steps'
+residuals fit in :data:`SQRT_INNER_BYTES`, the steps inside a block are not checkpointed
+again and the block length minimises the memory: one recomputation of each step, as with
+"step"); ``gradient_window=W`` cuts the gradient every W steps (truncated back-propagation:
+the loss is unchanged, the gradient ignores the influence of states more than W steps back -- the remedy when gradients explode on chaotic
 rollouts, see docs/gradients.md).
 
 Neighbour lists: allocated on the host from the initial state; the differentiated run uses that
@@ -512,6 +514,25 @@ def schedule_scene(scene: Scene, schedule: Schedule) -> Scene:
 SAVE_FIELD = jax.checkpoint_policies.save_only_these_names("self_field")
 
 
+#: ``checkpoint="sqrt"``: the steps inside a block of ~sqrt(n) steps keep their residuals (no
+#: per-step checkpoint) when sqrt(n) steps' residuals, traced once (``_step_residual_bytes``),
+#: stay below this many bytes: the backward pass then recomputes each step once instead of
+#: twice, and the block length becomes sqrt(n carry bytes / residual bytes) (least memory).
+#: Leader tip (n = 46): ~0.3 MB of residuals per step (an upper bound), 4 kB of carry.
+SQRT_INNER_BYTES = 64 * 2**20
+
+
+def _step_residual_bytes(fn, *args) -> int:
+    """Bytes of the residuals reverse mode saves for one un-checkpointed call ``fn(*args)``
+    (traced on abstract values: nothing runs; an upper bound, inputs are counted too)."""
+    spec = jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a)), args)
+    # the VJP closure is a pytree whose leaves are the residuals
+    res = jax.eval_shape(lambda *a: jax.vjp(fn, *a)[1], *spec)
+    return int(sum(math.prod(a.shape) * jnp.dtype(a.dtype).itemsize
+                   for a in jax.tree_util.tree_leaves(res)))
+
+
 def _cut(tree, flag):
     """stop_gradient on the float leaves of ``tree`` where ``flag`` (a traced bool)."""
     def f(a):
@@ -549,7 +570,7 @@ def schedule_rollout(scene: Scene, state, params, t_stop, nbrs=None, *,
     W = int(gradient_window) if gradient_window else 0
     cuts = (jnp.arange(n) % W == 0) & (jnp.arange(n) > 0) if W else jnp.zeros((n,), bool)
 
-    def one(c, x):
+    def one_p(params, c, x):
         ts, cut = x
         st, nb, carry = c
         if W:
@@ -562,21 +583,39 @@ def schedule_rollout(scene: Scene, state, params, t_stop, nbrs=None, *,
             obs[k] = jnp.asarray(fn(scene, new))
         return (new, nb2, carry), obs
 
+    def one(c, x):
+        return one_p(params, c, x)
+
     body = jax.checkpoint(one, policy=SAVE_FIELD) if checkpoint in ("step", "sqrt") else one
     c0 = (state, nbrs, init_carry(scene, state))
     if checkpoint != "sqrt" or n < 4:
         (st, nb, _), obs = jax.lax.scan(body, c0, (t_stop, cuts))
         return st, nb, obs
     K = int(math.ceil(math.sqrt(n)))
+    res = _step_residual_bytes(one_p, params, c0, (t_stop[0], cuts[0]))
+    if K * res <= SQRT_INNER_BYTES:
+        # a block's residuals are small: keep them rather than recompute each step, and size
+        # the blocks for the least memory, n/K carries + K steps' residuals:
+        # K = sqrt(n carry / residuals) (leader tip: K = 1, 4, 7 at T = 100, 1000, 3000; also
+        # the fastest: one block's residuals stay in cache)
+        body = one
+        carry = sum(math.prod(jnp.shape(a)) * jnp.dtype(jnp.result_type(a)).itemsize
+                    for a in jax.tree_util.tree_leaves(c0))
+        K = max(1, min(K, int(round(math.sqrt(n * carry / max(res, 1))))))
     G = int(math.ceil(n / K))
     pad = G * K - n
     # padding steps end at the last t_stop: dt = 0, nothing moves (rows dropped below)
     ts = jnp.concatenate([t_stop, jnp.full((pad,), t_stop[-1], t_stop.dtype)]).reshape(G, K)
     cs = jnp.concatenate([cuts, jnp.zeros((pad,), bool)]).reshape(G, K)
 
+    # short blocks (<= 4) of un-checkpointed steps are unrolled: no per-step residual stacking
+    # in a loop (leader tip, T = 1000: grad 3.8x -> 3.4x the forward; compile 9 s -> 24 s;
+    # a partial unroll of longer blocks only compiled longer)
+    unroll = K if (body is one and K <= 4) else 1
+
     @jax.checkpoint
     def group(c, x):
-        return jax.lax.scan(body, c, x)
+        return jax.lax.scan(body, c, x, unroll=unroll)
 
     (st, nb, _), obs = jax.lax.scan(group, c0, (ts, cs))
     obs = jax.tree_util.tree_map(lambda a: a.reshape((G * K,) + a.shape[2:])[:n], obs)

@@ -138,20 +138,33 @@ def main(argv=None) -> int:
                     help="stop growing N for a method once one step takes longer")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs",
                                                   "benchmarks", "step.json"))
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the --out json's rows of the methods not run now")
     args = ap.parse_args(argv)
     rows = []
+    kept, old_notes = [], {}
+    if args.merge and os.path.exists(args.out):
+        with open(args.out) as fh:
+            old = json.load(fh)
+        kept = [r for r in old.get("rows", []) if r["method"] not in args.methods]
+        old_notes = {m: old.get("machines", {}).get(m, old.get("machine")) for m in {r["method"] for r in kept}}
 
     def write():
-        fits = {}
-        for method in args.methods:
-            r = [x for x in rows if x["method"] == method]
+        fits, last_decade = {}, {}
+        all_rows = kept + rows
+        for method in sorted({x["method"] for x in all_rows}):
+            r = sorted((x for x in all_rows if x["method"] == method), key=lambda x: x["n"])
             if len(r) >= 2:
                 ns = np.array([x["n"] for x in r], float)
                 ts = np.array([x["step_s"] for x in r], float)
                 fits[method] = float(np.polyfit(np.log(ns), np.log(ts), 1)[0])
+                last_decade[method] = {"from_n": int(ns[-2]), "to_n": int(ns[-1]),
+                                       "exponent": float(np.log(ts[-1] / ts[-2]) / np.log(ns[-1] / ns[-2]))}
+        machines = {m: old_notes.get(m) for m in old_notes}
+        machines.update({m: machine() for m in args.methods})
         out = {"benchmark": "step", "scene": "axisym e/M+/M-, Morrow-Lowke chemistry, "
-               "cubic-kernel ring field, point charge", "machine": machine(), "rows": rows,
-               "scaling_exponent": fits,
+               "cubic-kernel ring field, point charge", "machine": machine(), "machines": machines,
+               "rows": all_rows, "scaling_exponent": fits, "scaling_exponent_last_interval": last_decade,
                "note": "step_s: median wall time of one jitted step (3 environment evaluations, "
                        "1 chemistry solve, 2 transport stages); shares are component time x "
                        "calls per step / step time; shared 2-core machine, ~2x noise"}

@@ -8,19 +8,24 @@ Parts (float64, SI; particles in a 1 mm cube, charges of both signs 3:1, 1e-15 C
 1. Error table: median / 99th-percentile relative field error against the direct sum for
    theta in {0.3, 0.5, 0.7, 1.0}, N = 2000, 3d and axisym, on a uniform cloud, a Plummer
    sphere (bare Coulomb) and the leader-tip scene's initial particles (cubic kernel, their h;
-   3d: the rings placed at random azimuths).
-2. Timings (3d, cubic spline kernel, h = half the mean spacing): time per field evaluation
-   after warm-up, median of several runs, for N = 1e3, 1e4, 1e5: the tree (theta 0.5, jitted
-   with a planned static capacity, tree rebuilt each call), the direct sum, pytreegrav
-   (parallel=True, quadrupole, one tree per charge sign, softening = the spline support 2h,
-   theta chosen to give the tree's median error; tree construction included) and jaxfmm's
-   KIFMM (field=True, p chosen to give the tree's median error; host setup included, and
-   timed separately) plus the exact spline near-field correction on the pairs closer than 2h
-   (scipy cKDTree + a jitted pair sum). Axisym: tree and direct for N = 1e3 .. 1e4.
+   3d: the rings placed at random azimuths). Leaves of 8 here (as in tests/test_tree.py): the
+   shipped defaults (32 / 16) would leave N = 2000 almost all near field.
+2. Timings (3d, cubic spline kernel, h = half the mean spacing) for N = 1e3, 1e4, 1e5, 1e6 and
+   axisym for N = 1e3, 1e4, 1e5: time per field evaluation after warm-up, median of several
+   runs. Errors against an exact direct sum evaluated at 2000 sampled targets (from all the
+   sources), so that every size has a measured error. Methods: the direct sum (N <= 1e5 in 3d,
+   <= 1e4 in axisym; beyond, an N^2 extrapolation labelled as such), the tree at the default
+   theta 0.5 and at the theta whose median error is ~1e-3 (the issue's comparison point),
+   pytreegrav (parallel=True, quadrupole, one tree per charge sign, softening = the spline
+   support 2h, theta matched to the tree's median error at 1e4; tree construction included)
+   and jaxfmm's KIFMM (p matched; its host setup + compile timed apart from the evaluation)
+   plus the exact spline near-field correction on the pairs closer than 2h (scipy cKDTree + a
+   jitted pair sum). Peak memory of the tree: XLA's compiled memory analysis (arguments +
+   outputs + temporaries) of the jitted evaluation, at every size.
 3. Speed-accuracy curves at N = 1e4 (median error vs time, one curve per method) and the
    crossover N where the tree becomes faster than the direct sum (log-log interpolation).
 
-The machine is shared: the load average is recorded and timings are noisy.
+The machine may be shared: the load average is recorded and timings are then noisy.
 """
 
 from __future__ import annotations
@@ -50,6 +55,9 @@ ROOT = Path(__file__).resolve().parents[1]
 MM = 1e-3
 QE = 1e-15
 THETAS = (0.3, 0.5, 0.7, 1.0)
+ERROR_TABLE_LEAF = 8
+TARGET_MEDIAN = 1e-3  # the issue's comparison point: equal median error 1e-3
+N_TARGETS = 2000  # sampled targets of the exact reference at large N
 
 
 def machine() -> dict:
@@ -132,9 +140,10 @@ def error_table(n=2000):
             Ed = np.asarray(electric_field(x, q, geometry=geometry, **kw))
             row = {}
             for th in THETAS:
-                row[str(th)] = stats(rel_err(T.tree_electric_field(x, q, geometry=geometry, theta=th, **kw), Ed))
+                E = T.tree_electric_field(x, q, geometry=geometry, theta=th, leaf_size=ERROR_TABLE_LEAF, **kw)
+                row[str(th)] = stats(rel_err(E, Ed))
             table[f"{geometry}/{dist}"] = {"n": int(len(x)), "softening": "cubic, scene h" if kw else "coulomb",
-                                          "theta": row}
+                                          "leaf_size": ERROR_TABLE_LEAF, "theta": row}
             print(geometry, dist, {k: "%.1e/%.1e" % (v["median"], v["p99"]) for k, v in row.items()}, flush=True)
     return table
 
@@ -150,12 +159,53 @@ def timing_cloud(geometry, n, seed=1):
     return x, mixed_charges(rng, n), h
 
 
-def tree_fn(x, q, geometry, h, theta):
+def tree_fn(x, q, geometry, h, theta, memory=None):
+    """The jitted tree evaluation (planned static capacity, tree rebuilt each call); with a
+    ``memory`` dict, also store XLA's compiled memory analysis of it there [MiB]."""
     cap = T.plan_capacity(x, geometry=geometry, kernel="cubic", h=h, theta=theta)
     f = jax.jit(lambda x, q: T.tree_electric_field(x, q, geometry=geometry, kernel="cubic", h=h, theta=theta,
                                                    capacity=cap))
     xj, qj = jnp.asarray(x), jnp.asarray(q)
+    if memory is not None:
+        try:
+            ma = f.lower(xj, qj).compile().memory_analysis()
+            mib = 1.0 / 2**20
+            memory.update(temp_MiB=ma.temp_size_in_bytes * mib,
+                          total_MiB=(ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes) * mib)
+        except Exception as exc:  # noqa: BLE001 - recorded
+            memory["error"] = repr(exc)[:200]
     return lambda: f(xj, qj)
+
+
+def sampled_reference(x, q, geometry, h, n_targets=N_TARGETS, seed=5):
+    """(idx, E_ref): the exact direct-sum field (all sources) at ``n_targets`` sampled particles."""
+    n = len(x)
+    idx = np.sort(np.random.default_rng(seed).choice(n, min(n, n_targets), replace=False))
+    if n <= n_targets:
+        return idx, np.asarray(direct_fn(x, q, geometry, h)())
+    xj, qj = jnp.asarray(x), jnp.asarray(q)
+    C = coulomb_constant(geometry)
+    if geometry == "3d":
+        spl = resolve_pair_model("3d", 0.0, "cubic")
+
+        @jax.jit
+        def block(xt):
+            def one(xi):
+                X = xi[None, :] - xj
+                g = point_field_factor(spl, jnp.sum(X * X, axis=1), h)
+                return C * jnp.sum((g * qj)[:, None] * X, axis=0)
+            return jax.lax.map(one, xt, batch_size=16)
+    else:
+        from jaxspark.field import axisym
+
+        @jax.jit
+        def block(xt):
+            def one(xi):
+                er, ez = axisym.ring_field(xi[0], xi[1], xj[:, 0], xj[:, 1], form="kernel", kernel="cubic", length=h)
+                return C * jnp.stack([jnp.sum(er * qj), jnp.sum(ez * qj)])
+            return jax.lax.map(one, xt, batch_size=16)
+    out = [np.asarray(block(xj[idx[k:k + 200]])) for k in range(0, len(idx), 200)]
+    return idx, np.concatenate(out)
 
 
 def direct_fn(x, q, geometry, h):
@@ -203,10 +253,11 @@ def _spline_correction(h):
     return corr
 
 
-def jaxfmm_fn(x, q, h, p, eval_only=False):
+def jaxfmm_fn(x, q, h, p, setup_times=None):
     """jaxfmm KIFMM field (-grad phi of sum q/r; scaled by C / normalisation measured below) plus the
-    spline correction on the cKDTree pairs closer than 2h. Setup (host tree) included unless
-    ``eval_only``."""
+    spline correction on the cKDTree pairs closer than 2h. The host setup (tree, operators) and
+    the evaluator's compile run once here (their wall time goes to ``setup_times["setup_s"]``);
+    the returned function times the evaluation and the correction (cKDTree pairs included)."""
     from jaxfmm import kifmm
     from scipy.spatial import cKDTree
 
@@ -225,14 +276,16 @@ def jaxfmm_fn(x, q, h, p, eval_only=False):
         j = np.concatenate([j, np.zeros(pad, j.dtype)]).astype(np.int32)  # (0, 0): r = 0, g - g = 0
         return jnp.asarray(i), jnp.asarray(j)
 
-    s = kifmm.setup(x, p=p, p2p_mixed=False)
-    fmm = kifmm.compile_evaluator(s, field=True)
     norm = _JAXFMM_NORM.setdefault("n", _jaxfmm_normalisation())
+    t0 = time.perf_counter()
+    fmm = kifmm.compile_evaluator(kifmm.setup(x, p=p, p2p_mixed=False), field=True)
+    jax.block_until_ready(fmm(qj))
+    if setup_times is not None:
+        setup_times["setup_s"] = time.perf_counter() - t0
 
     def run():
-        ev = fmm if eval_only else kifmm.compile_evaluator(kifmm.setup(x, p=p, p2p_mixed=False), field=True)
         i, j = pairs()
-        return ev(qj) * (C / norm) + corr(xj, qj, i, j)
+        return fmm(qj) * (C / norm) + corr(xj, qj, i, j)
 
     return run
 
@@ -266,20 +319,21 @@ def match(errors: dict, target: float):
 def speed_accuracy(n, quick):
     """Curves at N = n (3d): tree over theta, pytreegrav over theta, jaxfmm over p."""
     x, q, h = timing_cloud("3d", n)
-    Ed = np.asarray(direct_fn(x, q, "3d", h)())
+    idx, Eref = sampled_reference(x, q, "3d", h)
+    err = lambda E: stats(rel_err(np.asarray(E)[idx], Eref))  # noqa: E731
     reps = 3
     curves = {"tree": [], "pytreegrav": [], "jaxfmm": []}
-    for th in ((0.5,) if quick else (0.3, 0.5, 0.7, 1.0)):
+    for th in ((0.5, 0.7) if quick else (0.3, 0.5, 0.6, 0.7, 0.8, 1.0)):
         t, E = timeit(tree_fn(x, q, "3d", h, th), reps)
-        curves["tree"].append({"theta": th, "time_s": t, **stats(rel_err(E, Ed))})
-    for th in (0.3, 0.4, 0.5, 0.6, 0.8, 1.0):
+        curves["tree"].append({"theta": th, "time_s": t, **err(E)})
+    for th in ((0.5, 0.65) if quick else (0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.8, 1.0)):
         t, E = timeit(pytreegrav_fn(x, q, h, th), reps)
-        curves["pytreegrav"].append({"theta": th, "time_s": t, **stats(rel_err(E, Ed))})
-    for p in ((3, 4) if quick else (3, 4, 5, 6)):
+        curves["pytreegrav"].append({"theta": th, "time_s": t, **err(E)})
+    for p in ((3,) if quick else (3, 4)):
         try:
-            t, E = timeit(jaxfmm_fn(x, q, h, p), reps)
-            te, _ = timeit(jaxfmm_fn(x, q, h, p, eval_only=True), reps)
-            curves["jaxfmm"].append({"p": p, "time_s": t, "time_eval_only_s": te, **stats(rel_err(E, Ed))})
+            st = {}
+            t, E = timeit(jaxfmm_fn(x, q, h, p, st), reps)
+            curves["jaxfmm"].append({"p": p, "time_s": t, **st, **err(E)})
         except Exception as exc:  # noqa: BLE001 - record, do not hide
             curves["jaxfmm"].append({"p": p, "error": repr(exc)[:300]})
     for k, v in curves.items():
@@ -288,40 +342,66 @@ def speed_accuracy(n, quick):
     return curves
 
 
-def timings(sizes, theta_pt, p_fmm, axis_sizes):
+def _extrapolated_direct(rows, geometry, n):
+    """N^2 extrapolation of the direct time from the largest measured size (labelled)."""
+    pts = [r for r in rows if r["geometry"] == geometry and r.get("direct_s") and not r.get("direct_extrapolated")]
+    if not pts:
+        return None
+    r0 = max(pts, key=lambda r: r["n"])
+    return r0["direct_s"] * (n / r0["n"]) ** 2
+
+
+def timings(sizes, axis_sizes, theta_match, theta_pt, p_fmm, direct_max=(10**5, 10**4), fmm_max=10**5,
+            on_row=None):
+    """Rows per (geometry, N): direct, tree at theta 0.5 and theta_match, pytreegrav, jaxfmm;
+    ``on_row(rows)`` after each row (the caller saves partial results)."""
     rows = []
-    for n in sizes:
-        x, q, h = timing_cloud("3d", n)
-        reps = 3 if n <= 10**4 else 2
-        row = {"geometry": "3d", "n": n}
-        td, Ed = timeit(direct_fn(x, q, "3d", h), reps if n <= 10**4 else 1)
-        row["direct_s"] = td
-        tt, E = timeit(tree_fn(x, q, "3d", h, 0.5), reps)
-        row["tree_s"], row["tree_err"] = tt, stats(rel_err(E, Ed))
-        tp, E = timeit(pytreegrav_fn(x, q, h, theta_pt), reps)
-        row["pytreegrav_s"], row["pytreegrav_err"] = tp, stats(rel_err(E, Ed))
-        try:
-            tf, E = timeit(jaxfmm_fn(x, q, h, p_fmm), reps)
-            tfe, _ = timeit(jaxfmm_fn(x, q, h, p_fmm, eval_only=True), reps)
-            row["jaxfmm_s"], row["jaxfmm_eval_only_s"], row["jaxfmm_err"] = tf, tfe, stats(rel_err(E, Ed))
-        except Exception as exc:  # noqa: BLE001
-            row["jaxfmm_error"] = repr(exc)[:300]
-        print(row, flush=True)
-        rows.append(row)
-    for n in axis_sizes:
-        x, q, h = timing_cloud("axisym", n)
-        row = {"geometry": "axisym", "n": n}
-        td, Ed = timeit(direct_fn(x, q, "axisym", h), 3)
-        tt, E = timeit(tree_fn(x, q, "axisym", h, 0.5), 3)
-        row.update(direct_s=td, tree_s=tt, tree_err=stats(rel_err(E, Ed)))
-        print(row, flush=True)
-        rows.append(row)
+    for geometry, ns in (("3d", sizes), ("axisym", axis_sizes)):
+        dmax = direct_max[0] if geometry == "3d" else direct_max[1]
+        for n in ns:
+            x, q, h = timing_cloud(geometry, n)
+            reps = 3 if n <= 10**4 else 2
+            row = {"geometry": geometry, "n": n, "error_reference": f"exact direct sum at {min(n, N_TARGETS)} sampled targets"}
+            idx, Eref = sampled_reference(x, q, geometry, h)
+            err = lambda E: stats(rel_err(np.asarray(E)[idx], Eref))  # noqa: E731
+            if n <= dmax:
+                row["direct_s"], _ = timeit(direct_fn(x, q, geometry, h), 1 if n > 10**4 else reps)
+            else:
+                row["direct_s"] = _extrapolated_direct(rows, geometry, n)
+                row["direct_extrapolated"] = "N^2 from the largest measured size (not run: too slow here)"
+            for th in sorted({0.5, theta_match}):
+                mem = {}
+                t, E = timeit(tree_fn(x, q, geometry, h, th, memory=mem), reps)
+                key = "tree" if th == 0.5 else "tree_matched"
+                row[f"{key}_s"], row[f"{key}_err"], row[f"{key}_memory"] = t, err(E), mem
+                if key == "tree_matched":
+                    row["tree_matched_theta"] = th
+            if geometry == "3d":
+                tp, E = timeit(pytreegrav_fn(x, q, h, theta_pt), reps)
+                row["pytreegrav_s"], row["pytreegrav_err"], row["pytreegrav_theta"] = tp, err(E), theta_pt
+                if "tree_matched_s" in row:
+                    row["tree_matched_over_pytreegrav"] = row["tree_matched_s"] / tp
+                if n <= fmm_max:
+                    try:
+                        st = {}
+                        tf, E = timeit(jaxfmm_fn(x, q, h, p_fmm, st), reps)
+                        row.update(jaxfmm_s=tf, jaxfmm_setup_s=st.get("setup_s"), jaxfmm_err=err(E), jaxfmm_p=p_fmm)
+                    except Exception as exc:  # noqa: BLE001
+                        row["jaxfmm_error"] = repr(exc)[:300]
+                else:
+                    row["jaxfmm_skipped"] = "not run at this size: its host setup + compile took minutes at 1e5 here"
+            row["loadavg"] = list(os.getloadavg())
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+            if on_row is not None:
+                on_row(rows)
     return rows
 
 
 def crossover_n(rows, geometry):
     """N where tree_s = direct_s, by log-log interpolation between the measured sizes."""
-    pts = sorted((r["n"], r["direct_s"], r["tree_s"]) for r in rows if r["geometry"] == geometry)
+    pts = sorted((r["n"], r["direct_s"], r["tree_s"]) for r in rows
+                 if r["geometry"] == geometry and r.get("direct_s") and not r.get("direct_extrapolated"))
     for (n0, d0, t0), (n1, d1, t1) in zip(pts, pts[1:]):
         f0, f1 = math.log(t0 / d0), math.log(t1 / d1)
         if f0 > 0 >= f1:
@@ -359,43 +439,72 @@ def figure(curves, rows, path):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="N <= 1e4, fewer curve points")
+    ap.add_argument("--sizes", type=float, nargs="*", default=None, help="3d sizes (default 1e3 1e4 1e5 1e6)")
+    ap.add_argument("--axis-sizes", type=float, nargs="*", default=None, help="axisym sizes (default 1e3 1e4 1e5)")
+    ap.add_argument("--reuse-error-table", action="store_true",
+                    help="copy part 1 (the N = 2000 error table) from the existing --out json")
     ap.add_argument("--out", default=str(ROOT / "docs/benchmarks/tree.json"))
     ap.add_argument("--fig", default=str(ROOT / "docs/figures/tree_speed_accuracy.png"))
     ap.add_argument("--crossover", default=str(ROOT / "jaxspark/field/crossover.json"))
-    ap.add_argument("--large", type=int, default=0,
-                    help="only time N = LARGE (3d: tree, pytreegrav, jaxfmm at the matched settings of an "
-                         "existing --out json; no direct sum, no errors) and add the row to that json")
     args = ap.parse_args(argv)
-    if args.large:
-        return add_large(args)
     t_start = time.time()
-    rec = {"machine": machine(), "quick": bool(args.quick)}
-    rec["error_table"] = error_table()
+    rec = {"machine": machine(), "quick": bool(args.quick), "partial": True}
+
+    def save():  # after every part: a run cut short keeps what it measured
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(rec, indent=1))
+
+    if args.reuse_error_table:
+        old = json.loads(Path(args.out).read_text())
+        rec["error_table"] = old["error_table"]
+        rec["error_table_from"] = old.get("error_table_from", old["machine"].get("date"))
+    else:
+        rec["error_table"] = error_table()
+    save()
     n_curve = 10**4
     curves = speed_accuracy(n_curve, args.quick)
     curves["n"] = n_curve
     rec["speed_accuracy"] = curves
-    target = next(c["median"] for c in curves["tree"] if c["theta"] == 0.5)
+    save()
+    # the comparison point: the tree theta whose median error is closest to 1e-3 (not above
+    # 1.25e-3), and the pytreegrav theta / jaxfmm p with the median error closest to the tree's
+    theta_match = match({c["theta"]: c["median"] for c in curves["tree"]}, TARGET_MEDIAN)
+    target = next(c["median"] for c in curves["tree"] if c["theta"] == theta_match)
     theta_pt = match({c["theta"]: c["median"] for c in curves["pytreegrav"]}, target)
     fmm_ok = {c["p"]: c["median"] for c in curves["jaxfmm"] if "median" in c}
     p_fmm = match(fmm_ok, target) if fmm_ok else 4
-    rec["matched"] = {"tree_theta": 0.5, "target_median": target, "pytreegrav_theta": theta_pt, "jaxfmm_p": p_fmm}
-    sizes = [10**3, 3 * 10**3, 10**4] + ([] if args.quick else [10**5])
-    rec["timings"] = timings(sizes, theta_pt, p_fmm, [10**3, 3 * 10**3, 10**4])
+    rec["matched"] = {"target": TARGET_MEDIAN, "tree_theta": theta_match, "tree_median_at_1e4": target,
+                      "pytreegrav_theta": theta_pt, "jaxfmm_p": p_fmm, "matched_at_n": n_curve}
+    sizes = [int(v) for v in args.sizes] if args.sizes else ([10**3, 10**4] if args.quick else [10**3, 10**4, 10**5, 10**6])
+    axis = [int(v) for v in args.axis_sizes] if args.axis_sizes else ([10**3, 10**4] if args.quick else [10**3, 10**4, 10**5])
+    rec["timings"] = []
+
+    def on_row(rows):
+        rec["timings"] = rows
+        save()
+
+    rec["timings"] = timings(sizes, axis, theta_match, theta_pt, p_fmm, on_row=on_row)
+    rec.pop("partial")
     rec["skipped"] = {
-        "3d N=1e6": "not run: the direct reference (1e12 pairs) and the tree compile + run at 1e6 do not fit "
-                    "the few-minute budget on this shared 2-core machine; peak memory at 1e6 not measured",
-        "axisym N=1e5": "not run: the axisym direct sum at 1e5 (1e10 elliptic-integral pairs) takes minutes here",
+        "direct": "3d N = 1e6 and axisym N = 1e5 direct sums not run (1e12 pairs; 1e10 elliptic-integral pairs): "
+                  "their times are N^2 extrapolations (direct_extrapolated); errors use sampled exact targets",
+        "jaxfmm 1e6": "not run: its host setup + compile took minutes at 1e5 on this machine",
     }
     t3 = {r["n"]: r for r in rec["timings"] if r["geometry"] == "3d"}
-    if 10**4 in t3 and 10**5 in t3:
-        rec["tree_growth_exponent_1e4_1e5"] = math.log(t3[10**5]["tree_s"] / t3[10**4]["tree_s"]) / math.log(10)
-        rec["tree_over_pytreegrav_1e5"] = t3[10**5]["tree_s"] / t3[10**5]["pytreegrav_s"]
+    growth = {}
+    for a, b in ((10**4, 10**5), (10**5, 10**6), (10**4, 10**6)):
+        if a in t3 and b in t3:
+            for key in ("tree", "tree_matched", "pytreegrav"):
+                if f"{key}_s" in t3[a] and f"{key}_s" in t3[b]:
+                    growth[f"{key}_{a:.0e}_{b:.0e}"] = math.log(t3[b][f"{key}_s"] / t3[a][f"{key}_s"]) / math.log(b / a)
+    rec["growth_exponents"] = growth
+    rec["tree_matched_over_pytreegrav"] = {str(n): r.get("tree_matched_over_pytreegrav") for n, r in t3.items()}
     cross = {}
     how = {}
     for g in ("3d", "axisym"):
         cross[g], how[g] = crossover_n(rec["timings"], g)
     rec["crossover_n"] = cross
+    rec["crossover_how"] = how
     rec["wall_s"] = time.time() - t_start
     rec["machine"]["loadavg_end"] = list(os.getloadavg())
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -404,32 +513,8 @@ def main(argv=None):
     cx = {"crossover_n": cross, "how": how, "theta": 0.5, "softening": "cubic spline kernel, scalar h",
           "machine": rec["machine"], "source": "scripts/bench_tree.py"}
     Path(args.crossover).write_text(json.dumps(cx, indent=1) + "\n")
-    print(json.dumps({k: rec[k] for k in rec if k in ("matched", "crossover_n", "tree_growth_exponent_1e4_1e5",
-                                                       "tree_over_pytreegrav_1e5", "wall_s")}, indent=1))
-
-
-def add_large(args):
-    """Time one large N (3d) with the matched parameters stored in ``args.out`` and merge it."""
-    rec = json.loads(Path(args.out).read_text())
-    m = rec["matched"]
-    n = int(args.large)
-    x, q, h = timing_cloud("3d", n)
-    row = {"geometry": "3d", "n": n, "direct_s": None, "note": "no direct reference at this size (errors not measured)"}
-    row["tree_s"], _ = timeit(tree_fn(x, q, "3d", h, 0.5), 2)
-    row["pytreegrav_s"], _ = timeit(pytreegrav_fn(x, q, h, m["pytreegrav_theta"]), 2)
-    try:
-        row["jaxfmm_s"], _ = timeit(jaxfmm_fn(x, q, h, m["jaxfmm_p"]), 2)
-        row["jaxfmm_eval_only_s"], _ = timeit(jaxfmm_fn(x, q, h, m["jaxfmm_p"], eval_only=True), 2)
-    except Exception as exc:  # noqa: BLE001
-        row["jaxfmm_error"] = repr(exc)[:300]
-    row["loadavg"] = list(os.getloadavg())
-    print(row, flush=True)
-    rec["timings"] = [r for r in rec["timings"] if not (r["geometry"] == "3d" and r["n"] == n)] + [row]
-    t3 = {r["n"]: r for r in rec["timings"] if r["geometry"] == "3d"}
-    if 10**4 in t3 and n > 10**4:
-        rec[f"tree_growth_exponent_1e4_{n:.0e}"] = math.log(row["tree_s"] / t3[10**4]["tree_s"]) / math.log(n / 10**4)
-        rec[f"tree_over_pytreegrav_{n:.0e}"] = row["tree_s"] / row["pytreegrav_s"]
-    Path(args.out).write_text(json.dumps(rec, indent=1))
+    print(json.dumps({k: rec[k] for k in rec if k in ("matched", "crossover_n", "growth_exponents",
+                                                       "tree_matched_over_pytreegrav", "wall_s")}, indent=1))
 
 
 if __name__ == "__main__":

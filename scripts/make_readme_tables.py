@@ -157,14 +157,22 @@ def t_tree(bench: str) -> str:
             continue
         td, tt = r.get("direct_s"), r.get("tree_s")
         speed = td / tt if isinstance(td, (int, float)) and isinstance(tt, (int, float)) and tt else None
-        rows.append([r.get("geometry", "–"), num(r.get("n")), num(td), num(tt), num(speed),
-                     num(get(r, "tree_err", "median"), 2), num(get(r, "tree_err", "p99"), 2),
-                     num(r.get("pytreegrav_s")), num(get(r, "pytreegrav_err", "p99"), 2), num(r.get("jaxfmm_s"))])
-    out = [f"Timings at theta = {num(theta)} (tree) and the matched pytreegrav theta "
-           f"{num(get(d, 'matched', 'pytreegrav_theta'))} / jaxfmm order {num(get(d, 'matched', 'jaxfmm_p'))} "
-           "(matched to the tree's median error); errors are per-particle |E - E_direct| / |E_direct|.", "",
-           table(["geometry", "N", "direct (s)", "tree (s)", "direct / tree", "tree err. median", "tree err. p99",
-                  "pytreegrav (s)", "pytreegrav err. p99", "jaxfmm (s)"], rows)]
+        dcell = num(td) if not r.get("direct_extrapolated") or td is None else f"~{num(td)} (extrap.)"
+        mem = get(r, "tree_matched_memory", "total_MiB") or get(r, "tree_memory", "total_MiB")
+        rows.append([r.get("geometry", "–"), num(r.get("n")), dcell, num(tt), num(speed),
+                     num(get(r, "tree_err", "median"), 2), num(r.get("tree_matched_s")),
+                     num(get(r, "tree_matched_err", "median"), 2), num(r.get("pytreegrav_s")),
+                     num(get(r, "pytreegrav_err", "median"), 2), num(r.get("tree_matched_over_pytreegrav")),
+                     num(r.get("jaxfmm_s")), num(mem)])
+    out = [f"Time per field evaluation: the tree at the default theta = 0.5 and at theta = {num(theta)} "
+           f"(median error ~1e-3, the comparison point), pytreegrav at theta "
+           f"{num(get(d, 'matched', 'pytreegrav_theta'))} and jaxfmm at order {num(get(d, 'matched', 'jaxfmm_p'))} "
+           "(both matched to the tree's median error at N = 1e4); errors are per-particle "
+           "|E - E_direct| / |E_direct| against an exact direct sum (at 2000 sampled targets for large N); "
+           "memory: XLA's compiled size of the tree evaluation.", "",
+           table(["geometry", "N", "direct (s)", "tree θ=0.5 (s)", "direct / tree", "median err.",
+                  f"tree θ={num(theta)} (s)", "median err.", "pytreegrav (s)", "median err.",
+                  "tree / pytreegrav", "jaxfmm (s)", "tree memory (MiB)"], rows)]
     et = get(d, "error_table")
     if isinstance(et, dict) and et:
         thetas = sorted({k for v in et.values() if isinstance(v, dict) for k in (v.get("theta") or {})},
@@ -242,11 +250,16 @@ def t_grad(bench: str) -> str:
     for r in get(d, "cost", "rows", default=[]) or []:
         if not isinstance(r, dict):
             continue
-        rows.append([num(r.get("T")), num(r.get("forward_s")), num(r.get("jacfwd_over_forward"), 2),
-                     num(r.get("grad_step_over_forward"), 2), num(r.get("grad_step_temp_MiB"), 2),
-                     num(r.get("grad_sqrt_temp_MiB"), 2)])
+        rows.append([num(r.get("T")), num(r.get("forward_s")),
+                     f"{num(r.get('jacfwd_over_forward_cpu'), 2)} ({num(r.get('jacfwd_over_forward'), 2)})",
+                     f"{num(r.get('grad_step_over_forward_cpu'), 2)} ({num(r.get('grad_step_over_forward'), 2)})",
+                     f"{num(r.get('grad_sqrt_over_forward_cpu'), 2)} ({num(r.get('grad_sqrt_over_forward'), 2)})",
+                     num(r.get("grad_step_temp_MiB"), 2), num(r.get("grad_sqrt_temp_MiB"), 2)])
     head = f"{get(d, 'cost', 'scene', default='')}.\n\n" if get(d, "cost", "scene") else ""
+    head += ("Ratios to the forward rollout in process CPU time (wall-clock ratio in brackets: XLA runs "
+             "independent pieces of the forward on both cores, so wall ratios vary with the load).\n\n")
     out = head + table(["steps T", "forward (s)", "jacfwd / forward", "grad (checkpoint step) / forward",
+                        "grad (checkpoint sqrt) / forward",
                         "grad temp. memory, step (MiB)", "grad temp. memory, sqrt (MiB)"], rows)
     ef = get(d, "study", "efold_time_s")
     if ef is not None:
@@ -342,7 +355,9 @@ TABLES: dict[str, tuple[Callable[[str], str], str]] = {
     "field": (t_field, "field_direct.json: timings[].{geometry, dtype, n, softening, time_s, pairs_per_s, "
                        "fraction_of_peak}, targets.*.{target, measured}"),
     "tree": (t_tree, "tree.json: matched.{tree_theta, pytreegrav_theta, jaxfmm_p}, timings[].{geometry, n, "
-                     "direct_s, tree_s, tree_err.{median, p99}, pytreegrav_s, pytreegrav_err.p99, jaxfmm_s}, "
+                     "direct_s, direct_extrapolated, tree_s, tree_err.median, tree_matched_s, "
+                     "tree_matched_err.median, tree_matched_memory.total_MiB, pytreegrav_s, pytreegrav_err.median, "
+                     "tree_matched_over_pytreegrav, jaxfmm_s}, "
                      "error_table.<geometry/dist>.{n, softening, theta.<theta>.p99}, crossover_n"),
     "step": (t_step, "step.json: scene, rows[].{n, method, step_s, compile_step_s, share.{field, sph, chemistry}}"),
     "chemistry": (t_chemistry, "chemistry.json: equal_error_speedup[].{method, settings, err_max, seconds, "
@@ -350,8 +365,8 @@ TABLES: dict[str, tuple[Callable[[str], str], str]] = {
                                "sweep[0].particles"),
     "ensemble": (t_ensemble, "ensemble.json: scene, steps, goal, rows[].{members, ensemble_s, sequential_s, "
                              "speedup, member_steps_per_s, max_abs_diff_member0_W}"),
-    "grad": (t_grad, "grad.json: cost.scene, cost.rows[].{T, forward_s, jacfwd_over_forward, "
-                     "grad_step_over_forward, grad_step_temp_MiB, grad_sqrt_temp_MiB}, study.efold_time_s"),
+    "grad": (t_grad, "grad.json: cost.scene, cost.rows[].{T, forward_s, jacfwd_over_forward(_cpu), grad_sqrt_over_forward(_cpu), "
+                     "grad_step_over_forward(_cpu), grad_step_temp_MiB, grad_sqrt_temp_MiB}, study.efold_time_s"),
     "neighbors": (t_neighbors, "neighbors.json: rows[].{geometry, n, backend, pairs, allocate_s, rebuild_s, "
                                "density_s}"),
     "leader-tip": (t_leader, "leader_tip.json: config.{seeds, t_end}, results.<n>.stats.<quantity>.{mean, std, n} "

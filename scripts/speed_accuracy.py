@@ -110,40 +110,72 @@ def _field_errors(E, Ed):
     return float(np.percentile(e, 99)), float(np.median(e))
 
 
-def section_field(quick: bool, repeat: int) -> tuple[dict, list]:
+def _sampled_coulomb_reference(x, q, n_targets: int = 2000, seed: int = 5):
+    """(idx, E) exact bare-Coulomb field [V/m] of all sources at ``n_targets`` sampled particles
+    (self term excluded): the reference at sizes where the full direct sum is too slow."""
+    from jaxspark.units import EPS0
+
+    idx = np.sort(np.random.default_rng(seed).choice(len(x), n_targets, replace=False))
+    xj, qj = jnp.asarray(x), jnp.asarray(q)
+    C = 1.0 / (4.0 * math.pi * EPS0)
+
+    @jax.jit
+    def block(xt):
+        def one(xi):
+            X = xi[None, :] - xj
+            r2 = jnp.sum(X * X, axis=1)
+            pos = r2 > 0
+            y = jax.lax.rsqrt(jnp.where(pos, r2, 1.0))
+            return C * jnp.sum((jnp.where(pos, y * y * y, 0.0) * qj)[:, None] * X, axis=0)
+        return jax.lax.map(one, xt, batch_size=16)
+
+    return idx, np.concatenate([np.asarray(block(xj[idx[k:k + 200]])) for k in range(0, len(idx), 200)])
+
+
+def _field_points(n: int, thetas, repeat: int, with_f32: bool, tree_f32: bool = False):
+    """Points (direct, tree over theta, pytreegrav over theta) at N = n, 3d uniform cube."""
     import pytreegrav
 
     from jaxspark.field import electric_field
     from jaxspark.field import tree as T
     from jaxspark.units import EPS0
 
-    n = 400 if quick else 10_000
-    thetas = (0.5,) if quick else (0.3, 0.5, 0.7, 1.0)
     rng = np.random.default_rng(0)
     x = rng.random((n, 3)) * 1e-3
     q = rng.uniform(0.5, 1.5, n) * 1e-15
     pts, f32 = [], []
     direct = jax.jit(lambda a, b: electric_field(a, b))
-    Ed, t, c = best_time(direct, jnp.asarray(x), jnp.asarray(q), repeat=repeat)
-    Ed = np.asarray(Ed)
-    pts.append(_point("direct f64", t, 0.0, method="direct", dtype="float64", compile_s=c,
-                      median_error=0.0))
-    E32, t, c = best_time(direct, jnp.asarray(x, jnp.float32), jnp.asarray(q, jnp.float32), repeat=repeat)
-    p99, med = _field_errors(E32, Ed)
-    f32.append(_point("field direct f32", t, p99, method="direct", dtype="float32", compile_s=c,
+    big = n > 20_000
+    rep = 1 if big else repeat
+    Ed, t, c = best_time(direct, jnp.asarray(x), jnp.asarray(q), repeat=rep)
+    if big:  # errors at sampled targets against an exact sum (the full reference would be Ed itself)
+        idx, Eref = _sampled_coulomb_reference(x, q)
+        errs = lambda E: _field_errors(np.asarray(E)[idx], Eref)  # noqa: E731
+        ref_note = f"exact direct sum at {len(idx)} sampled targets"
+    else:
+        Ed = np.asarray(Ed)
+        errs = lambda E: _field_errors(E, Ed)  # noqa: E731
+        ref_note = "the direct sum (float64) at every particle"
+    p99, med = errs(Ed) if big else (0.0, 0.0)
+    pts.append(_point("direct f64", t, p99, method="direct", dtype="float64", compile_s=c,
                       median_error=med))
-    f32.append(dict(pts[0], label="field direct f64"))
+    if with_f32:
+        E32, t, c = best_time(direct, jnp.asarray(x, jnp.float32), jnp.asarray(q, jnp.float32), repeat=rep)
+        p99, med = errs(E32)
+        f32.append(_point("field direct f32", t, p99, method="direct", dtype="float32", compile_s=c,
+                          median_error=med))
+        f32.append(dict(pts[0], label="field direct f64"))
     for th in thetas:
         # eager call: the tree sizes its interaction lists on the first call (compiles once)
         E, t, c = best_time(lambda a, b: T.tree_electric_field(a, b, theta=th), x, q, repeat=repeat)
-        p99, med = _field_errors(E, Ed)
+        p99, med = errs(E)
         pts.append(_point(f"tree theta={th}", t, p99, method="tree", theta=th, dtype="float64",
                           compile_s=c, median_error=med))
-        if th == 0.5 and not quick:
+        if th == 0.5 and tree_f32:
             f32.append(dict(pts[-1], label="field tree theta=0.5 f64"))
             E, t, c = best_time(lambda a, b: T.tree_electric_field(a, b, theta=th),
                                 x.astype(np.float32), q.astype(np.float32), repeat=repeat)
-            p99, med = _field_errors(E, Ed)
+            p99, med = errs(E)
             f32.append(_point("field tree theta=0.5 f32", t, p99, method="tree", theta=th,
                               dtype="float32", compile_s=c, median_error=med))
         for quad in (False, True):
@@ -152,14 +184,24 @@ def section_field(quick: bool, repeat: int) -> tuple[dict, list]:
                                                                  method="tree"),
                                   repeat=repeat)
             # gravity attracts like charges, Coulomb repels: E = -a
-            p99, med = _field_errors(-np.asarray(acc), Ed)
+            p99, med = errs(-np.asarray(acc))
             pts.append(_point(f"pytreegrav theta={th}{' quad' if quad else ''}", t, p99,
                               method="pytreegrav", theta=th, quadrupole=quad, dtype="float64",
                               median_error=med))
     chart = finish_chart(pts, f"field, 3d uniform cube, N = {n}", "99th pct relative field error")
     chart["n"] = n
-    chart["cut"] = ("N = 1e5 not run: the direct reference alone takes minutes on 2 shared "
-                    "cores and the tree's compile + run ~10x the 1e4 cost")
+    chart["reference"] = ref_note
+    return chart, f32
+
+
+def section_field(quick: bool, repeat: int) -> tuple[dict, list]:
+    """The field chart at N = 1e4 (float32 points too) and, as ``problems["N = 100000"]``, at
+    N = 1e5 (errors at 2000 sampled targets; quick: N = 400 only)."""
+    thetas = (0.5,) if quick else (0.3, 0.5, 0.7, 1.0)
+    chart, f32 = _field_points(400 if quick else 10_000, thetas, repeat, with_f32=True, tree_f32=not quick)
+    if not quick:
+        big, _ = _field_points(100_000, thetas, min(repeat, 2), with_f32=False)
+        chart["problems"] = {"N = 100000": big}
     return chart, f32
 
 
@@ -553,7 +595,8 @@ def tree_error(theta: float, n: int = 2000, seed: int = 11) -> dict:
     x = rng.random((n, 3)) * 1e-3
     q = rng.uniform(0.5, 1.5, n) * 1e-15 * np.where(rng.random(n) < 0.75, 1.0, -1.0)
     Ed = np.asarray(electric_field(x, q))
-    p99, med = _field_errors(T.tree_electric_field(x, q, theta=theta), Ed)
+    # leaves of 8 (as tests/test_tree.py): the shipped 32 leave N = 2000 nearly all near field
+    p99, med = _field_errors(T.tree_electric_field(x, q, theta=theta, leaf_size=8), Ed)
     return {"median": med, "p99": p99}
 
 
@@ -669,8 +712,10 @@ def figures(out: dict, figdir: str) -> list:
     for name in ("field", "transport", "chemistry"):
         if name not in ch:
             continue
-        fig = Figure(figsize=(6.5, 4.5), layout="constrained")
-        _chart_axes(fig.subplots(), ch[name], groupkey="method")
+        subs = [ch[name]] + list((ch[name].get("problems") or {}).values())
+        fig = Figure(figsize=(6.5 * len(subs), 4.5), layout="constrained")
+        for ax, c in zip(np.atleast_1d(fig.subplots(1, len(subs))), subs):
+            _chart_axes(ax, c, groupkey="method")
         written.append(_save(fig, figdir, f"speed_accuracy_{name}.png"))
     if ch.get("precision", {}).get("problems"):
         probs = ch["precision"]["problems"]

@@ -28,6 +28,7 @@ from jaxspark.field.morton import morton_keys, morton_order
 from jaxspark.field.multipole import expansion, green_derivatives, leaf_moments, m2l_radial
 from jaxspark.field.multipole import evaluate_locals, taylor_coefficients
 from jaxspark.field.ring_multipole import ring_green, ring_m2l
+from jaxspark.field import spatial_tree
 from jaxspark.field.spatial_tree import tree_layout
 from jaxspark.field import axisym
 
@@ -35,6 +36,14 @@ N = 1000  # default tests
 N_ACC = 2000  # slow acceptance tests
 MM = 1e-3  # lengths in metres: a 1 mm cloud
 QE = 1e-15  # charges in coulombs
+
+
+@pytest.fixture(autouse=True)
+def _small_leaves(request, monkeypatch):
+    """Leaves of 8 in these small-N tests, so that their trees have several levels and many
+    far pairs: the shipped defaults (32 in 3d, 16 in axisym, tuned for speed at N >= 1e4) leave
+    N = 2000 nearly all near field (3d Plummer: median error 2e-15), which would test little."""
+    monkeypatch.setattr(spatial_tree, "DEFAULT_LEAF_SIZE", {3: 8, 2: 8})
 
 
 def _plummer(rng, n, a=MM):

@@ -38,6 +38,12 @@ Field from the lifted potential phi = (2/pi) F(S2, D2), F = K(m)/S, m = 1 - D2/S
 Q/(4 pi eps0)): dF/dD2 = -H/(2 D2 S), dF/dS2 = -G/(2 S^3) with G = (K - E)/m, H = K - G
 (both regular at m = 0, computed inside the AGM without dividing by m), then the chain rule
 through u, v and eps2(u, v): E_r = -2 [(r - a) phi_u + (r + a) phi_v], E_z = -2 dz (phi_u + phi_v).
+
+Derivatives of the field (jvp, grad, jacfwd): a custom JVP built from the closed-form second
+derivatives of phi (F_DD, F_DS, F_SS from K, G and dG/dm; e'' and de/dL of the lifts), so a
+reverse pass through a pair sum keeps 5 Jacobian planes and transposes a few multiply-adds per
+pair. It equals JAX's derivative of the formula (``_ring_field_plain``) to ~1e-14
+(tests/test_field_ring_derivative.py).
 """
 
 from __future__ import annotations
@@ -107,6 +113,13 @@ def _agm_kg_jvp(n_iter, primals, tangents):
     k, g = _agm_kg(m, kc, n_iter)
     kc2 = kc * kc
     dk = (k - g) / (2.0 * kc2)
+    dg = _dg_dm(m, kc2, k, g)
+    return (k, g), (dk * dm, dg * dm)
+
+
+def _dg_dm(m, kc2, k, g):
+    """dG/dm = (K - G (1 + k'^2))/(2 m k'^2) from K, G and k'^2 = 1 - m; the Taylor series
+    (_DG_SERIES) below m = 0.25, where the closed form cancels."""
     big = m > _M_SERIES
     ms = jnp.where(big, m, 1.0)
     dg_closed = (k - g * (1.0 + kc2)) / (2.0 * ms * kc2)
@@ -115,8 +128,7 @@ def _agm_kg_jvp(n_iter, primals, tangents):
     dg_series = jnp.zeros_like(mm)
     for c in reversed(_DG_SERIES[:n_terms]):
         dg_series = dg_series * mm + c
-    dg = jnp.where(big, dg_closed, dg_series)
-    return (k, g), (dk * dm, dg * dm)
+    return jnp.where(big, dg_closed, dg_series)
 
 
 def ellipke(m, kc=None, n_iter: int | None = None):
@@ -206,7 +218,23 @@ def ring_field(r, z, a, z0, *, form: str = "coulomb", kernel=None, length=0.0, n
 
     Exactly -grad of ``ring_potential`` (lift derivatives included); E_r = 0 on the axis.
     Broadcasts; with ``form="coulomb"`` a point on the ring's own wire gives 0.
+    Differentiable (jvp / grad / vmap): its derivatives are the closed-form second derivatives
+    of the potential (:func:`_ring_field_jacobian`), so reverse mode keeps 5 Jacobian planes
+    per pair block (7 when the length is differentiated) and its backward pass is a few
+    multiply-adds per pair instead of the transpose of the AGM, the lifts and the chain rule
+    (leader tip, n = 46: rollout gradient 5.1x -> 3.4x the forward time, docs/gradients.md). :func:`_ring_field_plain` is the same value,
+    differentiated by JAX through its operations (the reference of the tests).
     """
+    return _ring_field_cj(r, z, a, z0, length, form, kernel, n_iter)
+
+
+def _ring_field_plain(r, z, a, z0, *, form: str = "coulomb", kernel=None, length=0.0, n_iter=None):
+    """``ring_field`` without the custom derivative rule (JAX differentiates its operations)."""
+    return _ring_field_value(r, z, a, z0, form, kernel, length, n_iter)[:2]
+
+
+def _ring_field_value(r, z, a, z0, form, kernel, length, n_iter):
+    """(E_r, E_z) and the intermediates the derivative rule reuses."""
     dz, rm, rp, u, v = _geometry(r, z, a, z0)
     valid, d2, s2, m, kc, eu, ev = _lifted(r, a, u, v, form, kernel, length)
     n = agm_iterations(jnp.result_type(d2)) if n_iter is None else n_iter
@@ -222,4 +250,141 @@ def ring_field(r, z, a, z0, *, form: str = "coulomb", kernel=None, length=0.0, n
         phi_v = f_d * ev + f_s * (1.0 + ev)
     er = -2.0 * c * (rm * phi_u + rp * phi_v)
     ez = -2.0 * c * dz * (phi_u + phi_v)
-    return jnp.where(valid, er, 0.0), jnp.where(valid, ez, 0.0)
+    out_r, out_z = jnp.where(valid, er, 0.0), jnp.where(valid, ez, 0.0)
+    return out_r, out_z, dict(dz=dz, rm=rm, rp=rp, u=u, v=v, valid=valid, d2=d2, s2=s2, m=m,
+                              kc=kc, eu=eu, ev=ev, k=k, g=g, s=s, f_d=f_d, f_s=f_s,
+                              phi_u=phi_u, phi_v=phi_v)
+
+
+def _kernel_lift_derivatives(x2, h, kernel: str):
+    """Derivatives of the kernel lift e(x^2; h) = h^2 ê(q2), q2 = x^2/h^2, ê = w - q2
+    (w = exp(-2 P2)): (e'' = d^2e/d(x^2)^2, de/dh, d e'/dh) with e' = ê' = w ff - 1,
+    ê'' = w (ff^2 + dff/dq2) (dw/dq2 = ff w, ff the 2-D field factor); 0 beyond the support."""
+    sc = softened_charge(kernel, 2)
+    q2 = x2 / (h * h)
+    inside = q2 < sc.support**2
+    q2i = jnp.where(inside, q2, 0.0)
+    w = jnp.exp(-2.0 * sc.potential(q2i, inside=True))
+    ff, dff = jax.jvp(lambda t: sc.field_factor(t, inside=True), (q2i,), (jnp.ones_like(q2i),))
+    e1 = w * ff - 1.0
+    e2h = w * (ff * ff + dff)  # d ê' / d q2
+    e_h = 2.0 * h * ((w - q2i) - q2i * e1)
+    e1_h = -2.0 * q2i * e2h / h
+    z = jnp.zeros_like(q2i)
+    return (jnp.where(inside, e2h / (h * h), z), jnp.where(inside, e_h, z),
+            jnp.where(inside, e1_h, z))
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(5, 6, 7))
+def _ring_field_cj(r, z, a, z0, length, form, kernel, n_iter):
+    return _ring_field_value(r, z, a, z0, form, kernel, length, n_iter)[:2]
+
+
+def _ring_field_jacobian(r, z, a, z0, length, form, kernel, n_iter, need_length: bool):
+    """(E_r, E_z) and their partial derivatives by r, a, z (= -d/dz0) and the length.
+
+    phi(u, v) = c F(D2, S2), D2 = u + eps2, S2 = v + eps2 (u = d^2, v = s^2): with
+    H = K - G, k'^2 = D2/S2 and dG/dm (``_dg_dm``),
+      F_DD = (1.5 H / D2^2 - G_m / (S2 D2)) / (2 S),  F_DS = G_m / (2 S2^2 S),
+      F_SS = (1.5 G - k'^2 G_m) / (2 S2^2 S)
+    (from dK/dm = H/(2 k'^2), dm/dD2 = -1/S2, dm/dS2 = k'^2/S2); the lift enters through
+    dD2/du = 1 + e'(u), dS2/du = e'(u) (and u <-> v) plus e'' and de/dL. Then E_r =
+    -2c (rm phi_u + rp phi_v), E_z = -2c dz (phi_u + phi_v) differentiated with du/dr = 2 rm,
+    dv/dr = 2 rp, du/da = -2 rm, dv/da = 2 rp, du/dz = dv/dz = 2 dz. d/dz E_r = d/dr E_z
+    (E = -grad phi). Returns (er, ez, J), J = dict(rr, ra, rz, za, zz[, rl, zl]): J["ra"] =
+    dE_r/da etc. ("rz" is both dE_r/dz and dE_z/dr; "rl", "zl": by the length)."""
+    er, ez, t = _ring_field_value(r, z, a, z0, form, kernel, length, n_iter)
+    c = 2.0 / math.pi
+    k, g, s, s2, d2, kc = t["k"], t["g"], t["s"], t["s2"], t["d2"], t["kc"]
+    kc2 = kc * kc
+    # (see _materialize: each is computed once instead of inside every consumer)
+    one = 1.0 + 0.0 * t["u"]
+    gm = _materialize(_dg_dm(t["m"], kc2, k, g), one)
+    inv_s2, inv_d2 = 1.0 / s2, 1.0 / d2
+    half_s = 0.5 / s
+    f_dd = half_s * (1.5 * (k - g) * inv_d2 * inv_d2 - gm * inv_s2 * inv_d2)
+    f_ds = half_s * gm * inv_s2 * inv_s2
+    f_ss = half_s * inv_s2 * inv_s2 * (1.5 * g - kc2 * gm)
+    f_dd, f_ds, f_ss = (_materialize(x, one) for x in (f_dd, f_ds, f_ss))
+    f_d, f_s, phi_u, phi_v = t["f_d"], t["f_s"], t["phi_u"], t["phi_v"]
+    phi_ul = phi_vl = None
+    if form == "kernel":
+        lifts = (t["eu"], t["ev"]) + _kernel_lift_derivatives(t["u"], length, kernel) + \
+            _kernel_lift_derivatives(t["v"], length, kernel)
+        eu1, ev1, eu2, eu_l, eu1_l, ev2, ev_l, ev1_l = (_materialize(x, one) for x in lifts)
+        pu, pv = 1.0 + eu1, 1.0 + ev1
+        fds = f_d + f_s
+        phi_uu = f_dd * pu * pu + 2.0 * f_ds * pu * eu1 + f_ss * eu1 * eu1 + fds * eu2
+        phi_vv = f_dd * ev1 * ev1 + 2.0 * f_ds * ev1 * pv + f_ss * pv * pv + fds * ev2
+        phi_uv = f_dd * pu * ev1 + f_ds * (pu * pv + eu1 * ev1) + f_ss * eu1 * pv
+        if need_length:
+            e_l = eu_l + ev_l
+            f_all = f_dd + 2.0 * f_ds + f_ss
+            phi_ul = (f_all * eu1 + f_dd + f_ds) * e_l + fds * eu1_l
+            phi_vl = (f_all * ev1 + f_ds + f_ss) * e_l + fds * ev1_l
+    else:
+        phi_uu, phi_uv, phi_vv = f_dd, f_ds, f_ss
+        if need_length and form in ("alpha", "plummer"):  # eps2 = L^2
+            e_l = 2.0 * length
+            phi_ul = (f_dd + f_ds) * e_l
+            phi_vl = (f_ds + f_ss) * e_l
+    # materialise the second derivatives once: XLA:CPU otherwise re-fuses their ~300-op
+    # expression into each of the Jacobian planes below (measured: 6x duplication)
+    phi_u, phi_v, phi_uu, phi_uv, phi_vv = (_materialize(x, one) for x in
+                                            (phi_u, phi_v, phi_uu, phi_uv, phi_vv))
+    if phi_ul is not None:
+        phi_ul, phi_vl = _materialize(phi_ul, one), _materialize(phi_vl, one)
+    rm, rp, dz = t["rm"], t["rp"], t["dz"]
+    pur = 2.0 * (phi_uu * rm + phi_uv * rp)  # d phi_u / dr
+    pvr = 2.0 * (phi_uv * rm + phi_vv * rp)
+    pua = 2.0 * (phi_uv * rp - phi_uu * rm)  # d phi_u / da
+    pva = 2.0 * (phi_vv * rp - phi_uv * rm)
+    puz = 2.0 * dz * (phi_uu + phi_uv)  # d phi_u / dz
+    pvz = 2.0 * dz * (phi_uv + phi_vv)
+    m2c = -2.0 * c
+    valid = t["valid"]
+    w = lambda x: jnp.where(valid, x, 0.0)  # noqa: E731
+    J = dict(rr=w(m2c * (phi_u + phi_v + rm * pur + rp * pvr)),
+             ra=w(m2c * (phi_v - phi_u + rm * pua + rp * pva)),
+             rz=w(m2c * (rm * puz + rp * pvz)),
+             za=w(m2c * dz * (pua + pva)),
+             zz=w(m2c * (phi_u + phi_v + dz * (puz + pvz))))
+    if phi_ul is not None:
+        J["rl"] = w(m2c * (rm * phi_ul + rp * phi_vl))
+        J["zl"] = w(m2c * dz * (phi_ul + phi_vl))
+    return er, ez, J
+
+
+def _materialize(x, one):
+    """x itself, computed once: ``x / one`` with ``one`` = 1 + 0 u (never folded for floats).
+    XLA:CPU has no multi-output loop fusion and duplicates cheap producers into every consumer
+    fusion, but not through a floating division (an "expensive" op); jax.lax.optimization_barrier
+    is removed before fusion there. Exact: x / 1 = x."""
+    return x / one
+
+
+def _is_zero(t) -> bool:
+    return type(t) is jax.custom_derivatives.SymbolicZero
+
+
+def _ring_field_jvp(form, kernel, n_iter, primals, tangents):
+    """Tangent of (E_r, E_z): the Jacobian above applied to (dr, dz, da, dz0, dlength)."""
+    r, z, a, z0, length = primals
+    dr, dzt, da, dz0, dl = tangents
+    need_l = not _is_zero(dl) and form != "coulomb"
+    er, ez, J = _ring_field_jacobian(r, z, a, z0, length, form, kernel, n_iter, need_l)
+    zero = jnp.zeros_like(er)
+    t_r, t_z = zero, zero
+    if not _is_zero(dr):
+        t_r, t_z = t_r + J["rr"] * dr, t_z + J["rz"] * dr
+    if not _is_zero(da):
+        t_r, t_z = t_r + J["ra"] * da, t_z + J["za"] * da
+    if not (_is_zero(dzt) and _is_zero(dz0)):
+        dd = (0.0 if _is_zero(dzt) else dzt) - (0.0 if _is_zero(dz0) else dz0)
+        t_r, t_z = t_r + J["rz"] * dd, t_z + J["zz"] * dd
+    if need_l:
+        t_r, t_z = t_r + J["rl"] * dl, t_z + J["zl"] * dl
+    return (er, ez), (jnp.broadcast_to(t_r, er.shape), jnp.broadcast_to(t_z, ez.shape))
+
+
+_ring_field_cj.defjvp(_ring_field_jvp, symbolic_zeros=True)

@@ -37,7 +37,12 @@ from .morton import bounding_cube, morton_order
 
 __all__ = ["TreeLayout", "Tree", "tree_layout", "build_tree", "upward", "slot_sources", "real_slots", "DEFAULT_LEAF_SIZE", "MAX_LEAF_SIZE"]
 
-DEFAULT_LEAF_SIZE = {3: 8, 2: 8}
+# Largest leaf per spatial dimension (3: "3d", 2: axisym rings), measured on 2 CPU cores
+# (uniform cloud, cubic kernel, h = half the spacing, theta 0.5, N = 1e4 .. 1e5): point pairs
+# are cheap next to the M2L of a node pair, so 3-D leaves of ~25 particles balance the near and
+# far sums (4.4x faster than leaves of 8 at 1e4); ring pairs cost ~25x a point pair, so
+# axisym leaves are smaller (16: 1.8x faster than 8, 1.4x faster than 32 at 1e4).
+DEFAULT_LEAF_SIZE = {3: 32, 2: 16}
 MAX_LEAF_SIZE = 256
 
 
@@ -103,6 +108,7 @@ class Tree(NamedTuple):
     radii (L+1, G)            radius bounds, no gradient
     hmax, hmean (L+1, G)      largest / mean hp per node (None without hp), no gradient
     origin (d,), scale ()     x_input = origin + scale * x
+    half (G, d)               half-widths of the leaf bounding boxes (about ``centres[L]``)
     """
 
     perm: jax.Array
@@ -115,6 +121,7 @@ class Tree(NamedTuple):
     hmean: Optional[jax.Array]
     origin: jax.Array
     scale: jax.Array
+    half: Optional[jax.Array] = None
 
 
 def slot_sources(layout: TreeLayout):
@@ -207,5 +214,5 @@ def build_tree(layout: TreeLayout, positions, charges, lengths=None, axisym: boo
 
     st = upward(leaf, combine, L)
     return Tree(
-        perm, xs, qs, hp, st["c"], st["r"], st.get("hmax"), st.get("hmean"), origin, scale
+        perm, xs, qs, hp, st["c"], st["r"], st.get("hmax"), st.get("hmean"), origin, scale, 0.5 * (hi - lo)
     )

@@ -209,19 +209,32 @@ def _near_sum(cfg: _Config, tree: Tree, near, length):
     A_all, B_all = near
     A_all = jnp.where(A_all >= 0, A_all, G)  # empty slot -> out of range (dropped)
     cap = A_all.shape[0]
+    split = cfg.support > 0 and cap > cfg.chunk
+    if split:
+        A_all, B_all, soft_all = _order_near_pairs(cfg, tree, A_all, B_all, length)
     c = max(1, min(cfg.chunk, cap))
     n_chunks = -(-cap // c)
     pad = n_chunks * c - cap
     if pad:
         A_all = jnp.concatenate([A_all, jnp.full((pad,), G, jnp.int32)])
         B_all = jnp.concatenate([B_all, jnp.zeros((pad,), jnp.int32)])
+        if split:
+            soft_all = jnp.concatenate([soft_all, jnp.zeros((pad,), bool)])
     A_all = A_all.reshape(n_chunks, c)
     B_all = B_all.reshape(n_chunks, c)
+    # per chunk: 0 = some pair within the kernel support (softened kernel), 1 = all pairs
+    # beyond it (bare kernel, exact there), 2 = no valid pair (skipped)
+    valid_chunk = jnp.any(A_all < G, axis=1)
+    if split:
+        soft_chunk = jnp.any(soft_all.reshape(n_chunks, c), axis=1)
+        branch = jnp.where(soft_chunk, 0, jnp.where(valid_chunk, 1, 2)).astype(jnp.int32)
+    else:
+        branch = jnp.where(valid_chunk, 0, 2).astype(jnp.int32)
     model = cfg.model
     potential = cfg.kind == "potential"
     eye = jnp.eye(S, dtype=bool)
 
-    def block(A, B):
+    def block(A, B, model):
         Ac = jnp.minimum(A, G - 1)
         both = (A != B)[:, None]  # off-diagonal pairs act both ways
         xa, xb = xs[:, Ac], xs[:, B]  # (d, c, S)
@@ -238,10 +251,17 @@ def _near_sum(cfg: _Config, tree: Tree, near, length):
                 p = jnp.where((A == B)[:, None, None] & eye[None], 0.0, p)
                 return jnp.sum(p * qb[:, None, :], axis=2), jnp.where(both, jnp.sum(p * qa[:, :, None], axis=1), 0.0)
             g = point_field_factor(model, r2, Lp)
-            gb = g * qb[:, None, :]
-            ga = g * qa[:, :, None]
-            ea = jnp.stack([jnp.sum(gb * Xk, axis=2) for Xk in X])
-            eb = jnp.stack([-jnp.sum(ga * Xk, axis=1) for Xk in X])
+            # the sums as batched mat-vecs (measured ~2x faster on XLA:CPU than two reductions
+            # of g * q * X): sum_j g_ij q_j (x_i - x_j) = x_i (g q)_i - (g (q x))_i, with x
+            # taken relative to the centre of leaf A so that the difference does not cancel
+            o = xa.mean(axis=2, keepdims=True)  # (d, c, 1)
+            ua, ub = xa - o, xb - o
+            wb = jnp.stack([qb] + [qb * ub[k] for k in range(3)], axis=-1)  # (c, S, 4)
+            wa = jnp.stack([qa] + [qa * ua[k] for k in range(3)], axis=-1)
+            sa = jnp.einsum("cij,cjk->cik", g, wb)
+            sb = jnp.einsum("cij,cik->cjk", g, wa)
+            ea = jnp.stack([ua[k] * sa[..., 0] - sa[..., k + 1] for k in range(3)])
+            eb = jnp.stack([ub[k] * sb[..., 0] - sb[..., k + 1] for k in range(3)])
             return ea, jnp.where(both[None], eb, 0.0)
         # axisym rings: fields of B's rings at A's points, and of A's rings at B's points
         r, z = xa[0][:, :, None], xa[1][:, :, None]
@@ -256,23 +276,57 @@ def _near_sum(cfg: _Config, tree: Tree, near, length):
         eb = jnp.stack([jnp.sum(er2 * qa[:, :, None], axis=1), jnp.sum(ez2 * qa[:, :, None], axis=1)])
         return ea, jnp.where(both[None], eb, 0.0)
 
+    bare = PairModel(model.geometry, "coulomb")
+    zero = ((jnp.zeros((c, S), tree.x.dtype),) * 2 if potential
+            else (jnp.zeros((d, c, S), tree.x.dtype),) * 2)
+
     @jax.checkpoint
     def body(acc, ab):
-        A, B = ab
-        ea, eb = block(A, B)
+        A, B, br = ab
+        ea, eb = jax.lax.switch(br, [lambda: block(A, B, model), lambda: block(A, B, bare), lambda: zero])
         Bt = jnp.where(A < G, B, G)
-        if potential:
-            acc = acc.at[A].add(ea, mode="drop").at[Bt].add(eb, mode="drop")
-        else:
-            acc = acc.at[:, A].add(ea, mode="drop").at[:, Bt].add(eb, mode="drop")
+        if not potential:  # leaf-major (G, d, S) accumulator: contiguous scattered rows
+            ea, eb = jnp.swapaxes(ea, 0, 1), jnp.swapaxes(eb, 0, 1)
+        acc = acc.at[A].add(ea, mode="drop").at[Bt].add(eb, mode="drop")
         return acc, None
 
-    acc0 = jnp.zeros((G, S) if potential else (d, G, S), tree.x.dtype)
+    acc0 = jnp.zeros((G, S) if potential else (G, d, S), tree.x.dtype)
     if n_chunks == 1:
-        acc, _ = body(acc0, (A_all[0], B_all[0]))
+        acc, _ = body(acc0, (A_all[0], B_all[0], branch[0]))
     else:
-        acc, _ = jax.lax.scan(body, acc0, (A_all, B_all))
-    return acc.reshape(lay.n_pad) if potential else acc.reshape(d, lay.n_pad)
+        acc, _ = jax.lax.scan(body, acc0, (A_all, B_all, branch))
+    return acc.reshape(lay.n_pad) if potential else jnp.swapaxes(acc, 0, 1).reshape(d, lay.n_pad)
+
+
+def _order_near_pairs(cfg: _Config, tree: Tree, A, B, length):
+    """The near leaf pairs reordered: pairs that come closer than the kernel support first
+    (they need the softened kernel), then pairs entirely beyond it (the bare kernel is exact
+    there: the far-field condition (2) of ``traversal``), then the empty slots (A == G).
+    Returns (A, B, soft) with soft (cap,) bool. A compaction by prefix sums, no sort."""
+    from .traversal import _prefix_sum
+
+    lay = cfg.layout
+    G, L = lay.n_leaves, lay.n_levels
+    Ac = jnp.minimum(A, G - 1)
+    cen = jax.lax.stop_gradient(tree.centres[L])
+    half = jax.lax.stop_gradient(tree.half)
+    # closest approach of the two leaf bounding boxes (tighter than the radius bound of (2))
+    sep = jnp.maximum(jnp.abs(cen[Ac] - cen[B]) - half[Ac] - half[B], 0.0)
+    gap = jnp.sqrt(jnp.sum(sep * sep, axis=-1))
+    if tree.hmax is not None:
+        hm = jax.lax.stop_gradient(tree.hmax[L])
+        hm = jnp.maximum(hm[Ac], hm[B])
+    else:
+        hm = jax.lax.stop_gradient(length)
+    valid = A < G
+    soft = valid & ~(gap >= cfg.support * hm)
+    hard = valid & ~soft
+    n_soft = jnp.sum(soft, dtype=jnp.int32)
+    n_valid = jnp.sum(valid, dtype=jnp.int32)
+    pos = jnp.where(soft, _prefix_sum(soft) - 1,
+                    jnp.where(hard, n_soft + _prefix_sum(hard) - 1, n_valid + _prefix_sum(~valid) - 1))
+    inv = jnp.zeros_like(pos).at[pos].set(jnp.arange(pos.shape[0], dtype=pos.dtype))
+    return A[inv], B[inv], soft[inv]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -333,19 +387,21 @@ def _far_sum(cfg: _Config, tree: Tree, far, length):
         return ring_m2l(ex, tA, sB, Mb, form="plummer", length=pl, reverse_moments=Ma)
 
     def body(own, ab):
+        # node-major accumulator (n_rows, n_l): each scattered update is one contiguous row
+        # (measured 4x cheaper on XLA:CPU than scattering columns of (n_l, n_rows))
         a, b = ab
         la, lb = m2l_chunk(a, b)
-        own = own.at[:, a].add(la, mode="drop")
-        own = own.at[:, jnp.where(a < n_rows, b, n_rows)].add(lb, mode="drop")
+        own = own.at[a].add(la.T, mode="drop")
+        own = own.at[jnp.where(a < n_rows, b, n_rows)].add(lb.T, mode="drop")
         return own, None
 
     Ac, Bc = A.reshape(n_chunks, c), B.reshape(n_chunks, c)
-    own0 = jnp.zeros((ex.n_l, n_rows), dtype)
+    own0 = jnp.zeros((n_rows, ex.n_l), dtype)
     if n_chunks == 1:
         own, _ = body(own0, (Ac[0], Bc[0]))
     else:
         own, _ = jax.lax.scan(jax.checkpoint(body), own0, (Ac, Bc))
-    own = jnp.moveaxis(own.reshape(ex.n_l, L + 1, G), 1, 0)  # (L+1, n_l, G)
+    own = jnp.moveaxis(own.T.reshape(ex.n_l, L + 1, G), 1, 0)  # (L+1, n_l, G)
     leaf_loc = locals_to_leaves(ex, own, centres)
     v = xg - centres[L][:, :, None]
     out = evaluate_locals(ex, leaf_loc, v, potential=potential)
@@ -438,7 +494,7 @@ def _plan_capacity(layout, positions, length, hv, theta, support, margin=1.15, a
     return _capacity_from_counts(cf, cn, margin)
 
 
-_DENSE_PAIRS = 1 << 16  # levels with at most this many node pairs are kept dense (no compaction)
+_DENSE_PAIRS = 1 << 10  # levels with at most this many node pairs are kept dense (no compaction)
 
 
 def _capacity_from_counts(cf, cn, margin):
@@ -571,7 +627,7 @@ def tree_electric_field(
 
     Same arguments and result as ``jaxspark.field.electric_field`` (geometries "3d" and
     "axisym"); ``theta`` in (0, 1] is the opening angle (smaller = more accurate; theta -> 0
-    reproduces the direct sum). Tree options: ``leaf_size`` (largest leaf, default 8),
+    reproduces the direct sum). Tree options: ``leaf_size`` (largest leaf, default 32 in 3d, 16 in axisym),
     ``max_depth`` (cap on the levels; ValueError if it cannot hold the particles),
     ``capacity`` (static list sizes; default from theta, grown automatically when called with
     concrete arrays), ``return_info`` (also return a ``TreeInfo``: overflow flag and the pair
