@@ -402,6 +402,8 @@ def crossover_n(rows, geometry):
     """N where tree_s = direct_s, by log-log interpolation between the measured sizes."""
     pts = sorted((r["n"], r["direct_s"], r["tree_s"]) for r in rows
                  if r["geometry"] == geometry and r.get("direct_s") and not r.get("direct_extrapolated"))
+    if not pts:
+        return None, "not measured in this run"
     for (n0, d0, t0), (n1, d1, t1) in zip(pts, pts[1:]):
         f0, f1 = math.log(t0 / d0), math.log(t1 / d1)
         if f0 > 0 >= f1:
@@ -446,7 +448,15 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "docs/benchmarks/tree.json"))
     ap.add_argument("--fig", default=str(ROOT / "docs/figures/tree_speed_accuracy.png"))
     ap.add_argument("--crossover", default=str(ROOT / "jaxspark/field/crossover.json"))
+    ap.add_argument("--finish", action="store_true",
+                    help="only derive the crossovers, ratios and figure from the existing --out json "
+                         "(a run cut short: its rows so far)")
     args = ap.parse_args(argv)
+    if args.finish:
+        rec = json.loads(Path(args.out).read_text())
+        if rec.get("partial"):
+            rec["partial"] = "the run was cut short (time budget); the rows it measured are kept"
+        return finish(rec, args, None)
     t_start = time.time()
     rec = {"machine": machine(), "quick": bool(args.quick), "partial": True}
 
@@ -490,6 +500,13 @@ def main(argv=None):
                   "their times are N^2 extrapolations (direct_extrapolated); errors use sampled exact targets",
         "jaxfmm 1e6": "not run: its host setup + compile took minutes at 1e5 on this machine",
     }
+    finish(rec, args, t_start)
+
+
+def finish(rec: dict, args, t_start: float) -> None:
+    """Derived numbers (growth exponents, ratios, crossovers), the json, the figure and
+    crossover.json, from ``rec`` (also used by --finish on a run that was cut short)."""
+    curves = rec["speed_accuracy"]
     t3 = {r["n"]: r for r in rec["timings"] if r["geometry"] == "3d"}
     growth = {}
     for a, b in ((10**4, 10**5), (10**5, 10**6), (10**4, 10**6)):
@@ -501,12 +518,20 @@ def main(argv=None):
     rec["tree_matched_over_pytreegrav"] = {str(n): r.get("tree_matched_over_pytreegrav") for n, r in t3.items()}
     cross = {}
     how = {}
+    try:
+        old_cross = json.loads(Path(args.crossover).read_text())
+    except (OSError, ValueError):
+        old_cross = {}
     for g in ("3d", "axisym"):
         cross[g], how[g] = crossover_n(rec["timings"], g)
+        if cross[g] is None:  # keep the previous measurement for a geometry not run now
+            cross[g] = old_cross.get("crossover_n", {}).get(g)
+            how[g] = f"not measured in this run; kept from the previous record ({old_cross.get('how', {}).get(g)})"
     rec["crossover_n"] = cross
     rec["crossover_how"] = how
-    rec["wall_s"] = time.time() - t_start
-    rec["machine"]["loadavg_end"] = list(os.getloadavg())
+    if t_start is not None:
+        rec["wall_s"] = time.time() - t_start
+        rec["machine"]["loadavg_end"] = list(os.getloadavg())
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(rec, indent=1))
     figure(curves, rec["timings"], Path(args.fig))

@@ -184,8 +184,16 @@ def t_tree(bench: str) -> str:
                 table(["geometry / distribution"] + [f"theta {t}" for t in thetas], erows)]
     cross = get(d, "crossover_n")
     if isinstance(cross, dict):
-        out += ["", "Direct/tree crossover (N; what method=\"auto\" uses): "
+        out += ["", "Direct/tree crossover of the field alone in this run (N): "
                 + ", ".join(f"{k} {num(v)}" for k, v in cross.items() if not isinstance(v, (dict, list)))]
+    try:
+        auto = json.loads(open(os.path.join(ROOT, "jaxspark", "field", "crossover.json")).read()).get("crossover_n", {})
+        out += ["", "What method=\"auto\" uses (`jaxspark/field/crossover.json`): "
+                + ", ".join(f"{k} {num(v)}" for k, v in auto.items()) + "."]
+    except (OSError, ValueError):
+        pass
+    if get(d, "crossover_note"):
+        out += ["", str(get(d, "crossover_note"))]
     out += ["", machine_note(d, "tree.json")]
     return "\n".join(out)
 
@@ -203,8 +211,14 @@ def t_step(bench: str) -> str:
                      num(sh.get("field"), 2), num(sh.get("sph"), 2), num(sh.get("chemistry"), 2)])
     scene = get(d, "scene")
     head = f"Scene: {scene}.\n\n" if scene else ""
+    growth = []
+    for m, v in (get(d, "scaling_exponent") or {}).items():
+        per = [f"{num(x.get('from_n'))}->{num(x.get('to_n'))}: N^{num(x.get('exponent'), 2)}"
+               for x in (get(d, "scaling_exponent_per_interval", m) or []) if isinstance(x, dict)]
+        growth.append(f"{m} N^{num(v, 2)} (least squares)" + (f"; per interval {', '.join(per)}" if per else ""))
+    tail = ("\n\nCost growth per step, t ~ N^p: " + "; ".join(growth) + ".") if growth else ""
     return head + table(["N", "field method", "step (s)", "compile (s)", "field share", "SPH share",
-                         "chemistry share"], rows) + "\n\n" + machine_note(d, "step.json")
+                         "chemistry share"], rows) + tail + "\n\n" + machine_note(d, "step.json")
 
 
 def t_chemistry(bench: str) -> str:
@@ -330,7 +344,46 @@ def t_speed_accuracy(bench: str) -> str:
     mode = "quick run" if get(d, "quick") else "full run"
     return (f"Pareto fronts (fastest first) of `scripts/speed_accuracy.py` ({mode}); charts in "
             "`docs/figures/` and notebook 06.\n\n" + table(["study", "error measure", "settings", "Pareto front"], rows)
-            + "\n\n" + machine_note(d, "speed_accuracy.json"))
+            + "\n\n" + _defaults_paragraph(d) + "\n\n" + machine_note(d, "speed_accuracy.json"))
+
+
+#: the shipped default of each chart (jaxspark.scene.Solver / Safety) and the error bound a
+#: user would accept there, for the generated "defaults" lines of the speed-accuracy section
+_DEFAULTS = {
+    "field": ("tree theta=0.5", 1e-2, "Solver.theta = 0.5 (tree above the crossover)"),
+    "transport": ("cfl=0.25", 1e-2, "Safety.cfl = 0.25"),
+    "chemistry": ("rosenbrock substeps=4", 1e-3, "Solver.chemistry_method = 'rosenbrock', chemistry_substeps = 4"),
+}
+
+
+def _defaults_paragraph(d: dict) -> str:
+    """Embedded charts and, per chart, where the shipped default sits against the front."""
+    charts = get(d, "charts") or {}
+    lines = ["Charts: " + " ".join(f"![{k}](docs/figures/speed_accuracy_{k}.png)"
+                                   for k in ("field", "transport", "chemistry", "leader", "precision")), "",
+             "Defaults against the charts (generated: the default's point, the cheapest point within the "
+             "bound, and whether the default is on the Pareto front):", ""]
+    for name, (key, bound, what) in _DEFAULTS.items():
+        c = charts.get(name)
+        if not isinstance(c, dict) or "points" not in c:
+            continue
+        subs = [(f"N = {num(c.get('n'))}" if c.get("n") else name, c)]
+        subs += [(k, v) for k, v in (c.get("problems") or {}).items() if isinstance(v, dict) and "points" in v]
+        for label, ch in subs:
+            pts = ch["points"]
+            mine = [i for i, p in enumerate(pts) if key in str(p.get("label"))]
+            if not mine:
+                continue
+            i = max(mine, key=lambda j: pts[j].get("particles", 0) or 0)  # the largest n shown
+            p = pts[i]
+            ok = [q for q in pts if isinstance(q.get("error"), (int, float)) and q["error"] <= bound]
+            best = min(ok, key=lambda q: q["wall_s"]) if ok else None
+            on = i in ch.get("pareto", [])
+            lines.append(f"- {name} ({label}), default {what}: `{p['label']}` {num(p['wall_s'], 2)} s, "
+                         f"error {num(p['error'], 2)} ({'on' if on else 'not on'} the front); cheapest within "
+                         f"{num(bound)}: " + (f"`{best['label']}` {num(best['wall_s'], 2)} s, error "
+                                              f"{num(best['error'], 2)}" if best else "none"))
+    return "\n".join(lines)
 
 
 def t_validation(bench: str) -> str:
@@ -359,7 +412,8 @@ TABLES: dict[str, tuple[Callable[[str], str], str]] = {
                      "tree_matched_err.median, tree_matched_memory.total_MiB, pytreegrav_s, pytreegrav_err.median, "
                      "tree_matched_over_pytreegrav, jaxfmm_s}, "
                      "error_table.<geometry/dist>.{n, softening, theta.<theta>.p99}, crossover_n"),
-    "step": (t_step, "step.json: scene, rows[].{n, method, step_s, compile_step_s, share.{field, sph, chemistry}}"),
+    "step": (t_step, "step.json: scene, rows[].{n, method, step_s, compile_step_s, share.{field, sph, chemistry}}, "
+                     "scaling_exponent, scaling_exponent_per_interval"),
     "chemistry": (t_chemistry, "chemistry.json: equal_error_speedup[].{method, settings, err_max, seconds, "
                                "scipy_seconds_same_error, speedup}, reference.{method, rtol}, problem.dt, "
                                "sweep[0].particles"),
