@@ -69,6 +69,7 @@ def test_frequencies_and_times():
     assert float(c.effective_ionization_frequency) == pytest.approx(2.680e9, rel=1e-3)
     assert np.exp(float(c.effective_ionization_frequency) * 1e-9) == pytest.approx(14.58, rel=1e-3)
     assert 1 / float(air.morrow_lowke(5e5, N_SI).attachment_frequency) == pytest.approx(96.4e-9, rel=1e-3)
+    # rel 3e-3: the reference is quoted to 3 digits (19.2 ns = 19.15-19.25 ns); computed 19.153 ns
     assert 1 / float(air.morrow_lowke(20e5, N_SI).attachment_frequency) == pytest.approx(19.2e-9, rel=3e-3)
     x_rm = 18.0 / float(c.alpha - c.eta)
     assert 0.12e-2 < x_rm < 0.16e-2

@@ -329,24 +329,29 @@ def test_overflow_is_never_silent():
     assert np.max(_rel_err(E2, electric_field(x, q))) < 1e-10
 
 
-def test_gradient_exact_at_theta_zero_3d():
-    """jax.grad through the tree (tree build, near sums, empty far list) w.r.t. positions and
-    charges equals the gradient through the direct sum at theta -> 0 (relative 1e-9)."""
-    x, rng = _cloud("3d", "uniform", seed=14, n=200)
-    q = _charges(rng, 200, "mixed")
-    w = jnp.asarray(rng.normal(size=(200, 3)))
-    kw = dict(kernel="cubic", h=0.05 * MM)
-    cap = T.plan_capacity(x, theta=1e-9, **kw)
+def _assert_grad_matches_direct(x, q, w, theta, order, rtol, **kw):
+    """jax.grad of sum(w . E) * 1e-6 w.r.t. (positions, charges) through the tree (planned
+    capacity) equals the gradient through the direct sum within ``rtol`` (global, per argument)."""
+    cap = T.plan_capacity(x, theta=theta, **kw)
 
     def loss(x, q, tree):
-        E = T.tree_electric_field(x, q, theta=1e-9, capacity=cap, order=1, **kw) if tree else electric_field(x, q, **kw)
+        E = T.tree_electric_field(x, q, theta=theta, capacity=cap, order=order, **kw) if tree else electric_field(x, q, **kw)
         return jnp.sum(w * E) * 1e-6
 
     gt = jax.grad(lambda x, q: loss(x, q, True), argnums=(0, 1))(jnp.asarray(x), jnp.asarray(q))
     gd = jax.grad(lambda x, q: loss(x, q, False), argnums=(0, 1))(jnp.asarray(x), jnp.asarray(q))
     for a, b in zip(gt, gd):
         a, b = np.asarray(a), np.asarray(b)
-        assert np.all(np.isfinite(a)) and np.linalg.norm(a - b) <= 1e-9 * np.linalg.norm(b)
+        assert np.all(np.isfinite(a)) and np.linalg.norm(a - b) <= rtol * np.linalg.norm(b)
+
+
+def test_gradient_exact_at_theta_zero_3d():
+    """jax.grad through the tree (tree build, near sums, empty far list) w.r.t. positions and
+    charges equals the gradient through the direct sum at theta -> 0 (relative 1e-9)."""
+    x, rng = _cloud("3d", "uniform", seed=14, n=200)
+    q = _charges(rng, 200, "mixed")
+    w = jnp.asarray(rng.normal(size=(200, 3)))
+    _assert_grad_matches_direct(x, q, w, 1e-9, 1, 1e-9, kernel="cubic", h=0.05 * MM)
 
 
 @pytest.mark.slow
@@ -357,21 +362,7 @@ def test_gradient_matches_direct_3d():
     x, rng = _cloud("3d", "uniform", seed=13, n=600)
     q = _charges(rng, 600, "mixed")
     w = jnp.asarray(rng.normal(size=(600, 3)))
-    cap = T.plan_capacity(x, theta=0.4, kernel="cubic", h=0.03 * MM)
-
-    def loss(x, q, tree):
-        if tree:
-            E = T.tree_electric_field(x, q, theta=0.4, kernel="cubic", h=0.03 * MM, capacity=cap, order=3)
-        else:
-            E = electric_field(x, q, kernel="cubic", h=0.03 * MM)
-        return jnp.sum(w * E) * 1e-6
-
-    gt = jax.grad(lambda x, q: loss(x, q, True), argnums=(0, 1))(jnp.asarray(x), jnp.asarray(q))
-    gd = jax.grad(lambda x, q: loss(x, q, False), argnums=(0, 1))(jnp.asarray(x), jnp.asarray(q))
-    for a, b in zip(gt, gd):
-        a, b = np.asarray(a), np.asarray(b)
-        assert np.all(np.isfinite(a))
-        assert np.linalg.norm(a - b) <= 3e-3 * np.linalg.norm(b), np.linalg.norm(a - b) / np.linalg.norm(b)
+    _assert_grad_matches_direct(x, q, w, 0.4, 3, 3e-3, kernel="cubic", h=0.03 * MM)
 
 
 # --------------------------------------------------------------------------------------------
@@ -532,15 +523,4 @@ def test_gradient_matches_direct_axisym():
     x, rng = _cloud("axisym", "uniform", seed=23, n=600)
     q = _charges(rng, 600, "mixed")
     w = jnp.asarray(rng.normal(size=(600, 2)))
-    kw = dict(geometry="axisym", kernel="cubic", h=0.03 * MM)
-    cap = T.plan_capacity(x, theta=0.4, **kw)
-
-    def loss(x, q, tree):
-        E = T.tree_electric_field(x, q, theta=0.4, capacity=cap, order=3, **kw) if tree else electric_field(x, q, **kw)
-        return jnp.sum(w * E) * 1e-6
-
-    gt = jax.grad(lambda x, q: loss(x, q, True), argnums=(0, 1))(jnp.asarray(x), jnp.asarray(q))
-    gd = jax.grad(lambda x, q: loss(x, q, False), argnums=(0, 1))(jnp.asarray(x), jnp.asarray(q))
-    for a, b in zip(gt, gd):
-        a, b = np.asarray(a), np.asarray(b)
-        assert np.all(np.isfinite(a)) and np.linalg.norm(a - b) <= 1e-2 * np.linalg.norm(b)
+    _assert_grad_matches_direct(x, q, w, 0.4, 3, 1e-2, geometry="axisym", kernel="cubic", h=0.03 * MM)

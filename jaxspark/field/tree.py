@@ -68,7 +68,7 @@ from .multipole import evaluate_locals, expansion, green_derivatives, locals_to_
 from .multipole import taylor_coefficients, tree_moments
 from .ring_multipole import ring_m2l
 from .spatial_tree import Tree, TreeLayout, build_tree, real_slots, tree_layout
-from .traversal import count_pairs_host, interaction_lists
+from .traversal import _prefix_sum, count_pairs_host, interaction_lists
 
 __all__ = [
     "tree_electric_field",
@@ -303,8 +303,6 @@ def _order_near_pairs(cfg: _Config, tree: Tree, A, B, length):
     (they need the softened kernel), then pairs entirely beyond it (the bare kernel is exact
     there: the far-field condition (2) of ``traversal``), then the empty slots (A == G).
     Returns (A, B, soft) with soft (cap,) bool. A compaction by prefix sums, no sort."""
-    from .traversal import _prefix_sum
-
     lay = cfg.layout
     G, L = lay.n_leaves, lay.n_levels
     Ac = jnp.minimum(A, G - 1)
