@@ -17,13 +17,14 @@ Parts (float64, SI; particles in a 1 mm cube, charges of both signs 3:1, 1e-15 C
    <= 1e4 in axisym; beyond, an N^2 extrapolation labelled as such), the tree at the default
    theta 0.5 and at the theta whose median error is ~1e-3 (the issue's comparison point),
    pytreegrav (parallel=True, quadrupole, one tree per charge sign, softening = the spline
-   support 2h, theta matched to the tree's median error at 1e4; tree construction included)
+   support 2h, theta matched to the tree's median error at 1e5; tree construction included)
    and jaxfmm's KIFMM (p matched; its host setup + compile timed apart from the evaluation)
    plus the exact spline near-field correction on the pairs closer than 2h (scipy cKDTree + a
    jitted pair sum). Peak memory of the tree: XLA's compiled memory analysis (arguments +
    outputs + temporaries) of the jitted evaluation, at every size.
-3. Speed-accuracy curves at N = 1e4 (median error vs time, one curve per method) and the
-   crossover N where the tree becomes faster than the direct sum (log-log interpolation).
+3. Speed-accuracy curves at N = 1e4 and 1e5 (median error vs time, one curve per method; the
+   theta / p compared in part 2 are matched on the 1e5 curve, the issue's comparison point)
+   and the crossover N where the tree becomes faster than the direct sum (log-log interpolation).
 
 The machine may be shared: the load average is recorded and timings are then noisy.
 """
@@ -317,19 +318,21 @@ def match(errors: dict, target: float):
 
 
 def speed_accuracy(n, quick):
-    """Curves at N = n (3d): tree over theta, pytreegrav over theta, jaxfmm over p."""
+    """Curves at N = n (3d): tree over theta, pytreegrav over theta, jaxfmm over p (at N > 1e4
+    without the slowest, most accurate points: theta 0.3, p = 3 far from the 1e-3 target)."""
     x, q, h = timing_cloud("3d", n)
     idx, Eref = sampled_reference(x, q, "3d", h)
     err = lambda E: stats(rel_err(np.asarray(E)[idx], Eref))  # noqa: E731
     reps = 3
-    curves = {"tree": [], "pytreegrav": [], "jaxfmm": []}
-    for th in ((0.5, 0.7) if quick else (0.3, 0.5, 0.6, 0.7, 0.8, 1.0)):
+    big = n > 10**4
+    curves = {"tree": [], "pytreegrav": [], "jaxfmm": [], "n": n}
+    for th in ((0.5, 0.7) if quick else (0.3, 0.5, 0.6, 0.65, 0.7, 0.8, 1.0)[big:]):
         t, E = timeit(tree_fn(x, q, "3d", h, th), reps)
         curves["tree"].append({"theta": th, "time_s": t, **err(E)})
-    for th in ((0.5, 0.65) if quick else (0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.8, 1.0)):
+    for th in ((0.5, 0.65) if quick else (0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.8, 1.0)[big:]):
         t, E = timeit(pytreegrav_fn(x, q, h, th), reps)
         curves["pytreegrav"].append({"theta": th, "time_s": t, **err(E)})
-    for p in ((3,) if quick else (3, 4)):
+    for p in ((3,) if quick else (3, 4)[big:]):
         try:
             st = {}
             t, E = timeit(jaxfmm_fn(x, q, h, p, st), reps)
@@ -337,6 +340,8 @@ def speed_accuracy(n, quick):
         except Exception as exc:  # noqa: BLE001 - record, do not hide
             curves["jaxfmm"].append({"p": p, "error": repr(exc)[:300]})
     for k, v in curves.items():
+        if k == "n":
+            continue
         print("curve", k, [(c.get("theta", c.get("p")), round(c.get("time_s", float("nan")), 4),
                             "%.1e" % c.get("median", float("nan"))) for c in v], flush=True)
     return curves
@@ -352,19 +357,23 @@ def _extrapolated_direct(rows, geometry, n):
 
 
 def timings(sizes, axis_sizes, theta_match, theta_pt, p_fmm, direct_max=(10**5, 10**4), fmm_max=10**5,
-            on_row=None):
+            on_row=None, old_direct=None):
     """Rows per (geometry, N): direct, tree at theta 0.5 and theta_match, pytreegrav, jaxfmm;
-    ``on_row(rows)`` after each row (the caller saves partial results)."""
+    ``on_row(rows)`` after each row (the caller saves partial results). ``old_direct``:
+    {(geometry, n): (seconds, date)} direct times to reuse instead of re-running (labelled)."""
     rows = []
     for geometry, ns in (("3d", sizes), ("axisym", axis_sizes)):
         dmax = direct_max[0] if geometry == "3d" else direct_max[1]
         for n in ns:
             x, q, h = timing_cloud(geometry, n)
-            reps = 3 if n <= 10**4 else 2
+            reps = 3 if n <= 10**5 else 2  # medians; 2 runs after warm-up were noisy at 1e5
             row = {"geometry": geometry, "n": n, "error_reference": f"exact direct sum at {min(n, N_TARGETS)} sampled targets"}
             idx, Eref = sampled_reference(x, q, geometry, h)
             err = lambda E: stats(rel_err(np.asarray(E)[idx], Eref))  # noqa: E731
-            if n <= dmax:
+            if old_direct and (geometry, n) in old_direct:
+                row["direct_s"], when = old_direct[(geometry, n)]
+                row["direct_reused"] = f"direct sum not re-run: its time from the previous run ({when})"
+            elif n <= dmax:
                 row["direct_s"], _ = timeit(direct_fn(x, q, geometry, h), 1 if n > 10**4 else reps)
             else:
                 row["direct_s"] = _extrapolated_direct(rows, geometry, n)
@@ -414,25 +423,28 @@ def crossover_n(rows, geometry):
     return int(pts[-1][0]), "tree not faster up to the largest size measured (lower bound)"
 
 
-def figure(curves, rows, path):
+def figure(curve_sets, rows, path):
+    """Median error against time, one panel per curve size, one curve per method."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4.2))
-    for name, style in (("tree", "o-"), ("pytreegrav", "s--"), ("jaxfmm", "^-.")):
-        pts = [c for c in curves[name] if "time_s" in c]
-        if pts:
-            ax.loglog([c["time_s"] for c in pts], [c["median"] for c in pts], style,
-                      label=f"{name}" + (" (jaxspark)" if name == "tree" else ""))
-    d = [r for r in rows if r["geometry"] == "3d" and r["n"] == curves["n"]]
-    if d:
-        ax.axvline(d[0]["direct_s"], color="k", lw=1, ls=":", label="direct (exact)")
-    ax.set_xlabel("time per field evaluation [s]")
-    ax.set_ylabel("median relative field error")
-    ax.set_title(f"3d, N = {curves['n']}, cubic spline h, mixed charges (shared 2-core CPU)")
-    ax.legend()
+    fig, axes = plt.subplots(1, len(curve_sets), figsize=(6 * len(curve_sets), 4.2), squeeze=False)
+    for ax, curves in zip(axes[0], curve_sets):
+        for name, style in (("tree", "o-"), ("pytreegrav", "s--"), ("jaxfmm", "^-.")):
+            pts = [c for c in curves[name] if "time_s" in c]
+            if pts:
+                ax.loglog([c["time_s"] for c in pts], [c["median"] for c in pts], style,
+                          label=f"{name}" + (" (jaxspark)" if name == "tree" else ""))
+        d = [r for r in rows if r["geometry"] == "3d" and r["n"] == curves["n"] and r.get("direct_s")]
+        if d:
+            ax.axvline(d[0]["direct_s"], color="k", lw=1, ls=":", label="direct (exact)")
+        ax.axhline(TARGET_MEDIAN, color="0.6", lw=0.8)
+        ax.set_xlabel("time per field evaluation [s]")
+        ax.set_ylabel("median relative field error")
+        ax.set_title(f"3d, N = {curves['n']:.0e}, cubic spline h, mixed charges (2-core CPU)")
+        ax.legend()
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -445,6 +457,11 @@ def main(argv=None):
     ap.add_argument("--axis-sizes", type=float, nargs="*", default=None, help="axisym sizes (default 1e3 1e4 1e5)")
     ap.add_argument("--reuse-error-table", action="store_true",
                     help="copy part 1 (the N = 2000 error table) from the existing --out json")
+    ap.add_argument("--reuse-direct", type=float, nargs="*", default=None,
+                    help="3d sizes whose direct-sum time is copied from the existing --out json "
+                         "(the direct sum did not change; at 1e5 it takes minutes)")
+    ap.add_argument("--keep-geometry", choices=("3d", "axisym"), default=None,
+                    help="copy the timing rows of this geometry from the existing --out json instead of running them")
     ap.add_argument("--out", default=str(ROOT / "docs/benchmarks/tree.json"))
     ap.add_argument("--fig", default=str(ROOT / "docs/figures/tree_speed_accuracy.png"))
     ap.add_argument("--crossover", default=str(ROOT / "jaxspark/field/crossover.json"))
@@ -464,6 +481,18 @@ def main(argv=None):
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(rec, indent=1))
 
+    old_direct = {}
+    kept = []  # read before the first save() overwrites --out
+    if args.keep_geometry:
+        old = json.loads(Path(args.out).read_text())
+        kept = [dict(r, kept_from=old["machine"].get("date")) for r in old.get("timings", [])
+                if r["geometry"] == args.keep_geometry]
+    if args.reuse_direct:
+        old = json.loads(Path(args.out).read_text())
+        keep = {int(v) for v in args.reuse_direct}
+        for r in old.get("timings", []):
+            if r["geometry"] == "3d" and r["n"] in keep and r.get("direct_s") and not r.get("direct_extrapolated"):
+                old_direct[("3d", r["n"])] = (r["direct_s"], r.get("direct_reused") or old["machine"].get("date"))
     if args.reuse_error_table:
         old = json.loads(Path(args.out).read_text())
         rec["error_table"] = old["error_table"]
@@ -471,11 +500,14 @@ def main(argv=None):
     else:
         rec["error_table"] = error_table()
     save()
-    n_curve = 10**4
-    curves = speed_accuracy(n_curve, args.quick)
-    curves["n"] = n_curve
+    curves = speed_accuracy(10**4, args.quick)
     rec["speed_accuracy"] = curves
     save()
+    if not args.quick:  # the issue's comparison point is N = 1e5: match the methods there
+        curves = speed_accuracy(10**5, False)
+        rec["speed_accuracy_1e5"] = curves
+        save()
+    n_curve = curves["n"]
     # the comparison point: the tree theta whose median error is closest to 1e-3 (not above
     # 1.25e-3), and the pytreegrav theta / jaxfmm p with the median error closest to the tree's
     theta_match = match({c["theta"]: c["median"] for c in curves["tree"]}, TARGET_MEDIAN)
@@ -483,17 +515,22 @@ def main(argv=None):
     theta_pt = match({c["theta"]: c["median"] for c in curves["pytreegrav"]}, target)
     fmm_ok = {c["p"]: c["median"] for c in curves["jaxfmm"] if "median" in c}
     p_fmm = match(fmm_ok, target) if fmm_ok else 4
-    rec["matched"] = {"target": TARGET_MEDIAN, "tree_theta": theta_match, "tree_median_at_1e4": target,
+    rec["matched"] = {"target": TARGET_MEDIAN, "tree_theta": theta_match, "tree_median": target,
                       "pytreegrav_theta": theta_pt, "jaxfmm_p": p_fmm, "matched_at_n": n_curve}
     sizes = [int(v) for v in args.sizes] if args.sizes else ([10**3, 10**4] if args.quick else [10**3, 10**4, 10**5, 10**6])
     axis = [int(v) for v in args.axis_sizes] if args.axis_sizes else ([10**3, 10**4] if args.quick else [10**3, 10**4, 10**5])
     rec["timings"] = []
+    if args.keep_geometry:
+        if args.keep_geometry == "3d":
+            sizes = []
+        else:
+            axis = []
 
     def on_row(rows):
-        rec["timings"] = rows
+        rec["timings"] = kept + rows
         save()
 
-    rec["timings"] = timings(sizes, axis, theta_match, theta_pt, p_fmm, on_row=on_row)
+    rec["timings"] = kept + timings(sizes, axis, theta_match, theta_pt, p_fmm, on_row=on_row, old_direct=old_direct)
     rec.pop("partial")
     rec["skipped"] = {
         "direct": "3d N = 1e6 and axisym N = 1e5 direct sums not run (1e12 pairs; 1e10 elliptic-integral pairs): "
@@ -506,7 +543,7 @@ def main(argv=None):
 def finish(rec: dict, args, t_start: float) -> None:
     """Derived numbers (growth exponents, ratios, crossovers), the json, the figure and
     crossover.json, from ``rec`` (also used by --finish on a run that was cut short)."""
-    curves = rec["speed_accuracy"]
+    curve_sets = [c for c in (rec.get("speed_accuracy"), rec.get("speed_accuracy_1e5")) if c]
     t3 = {r["n"]: r for r in rec["timings"] if r["geometry"] == "3d"}
     growth = {}
     for a, b in ((10**4, 10**5), (10**5, 10**6), (10**4, 10**6)):
@@ -534,7 +571,7 @@ def finish(rec: dict, args, t_start: float) -> None:
         rec["machine"]["loadavg_end"] = list(os.getloadavg())
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(rec, indent=1))
-    figure(curves, rec["timings"], Path(args.fig))
+    figure(curve_sets, rec["timings"], Path(args.fig))
     cx = {"crossover_n": cross, "how": how, "theta": 0.5, "softening": "cubic spline kernel, scalar h",
           "machine": rec["machine"], "source": "scripts/bench_tree.py"}
     Path(args.crossover).write_text(json.dumps(cx, indent=1) + "\n")

@@ -167,7 +167,7 @@ def t_tree(bench: str) -> str:
     out = [f"Time per field evaluation: the tree at the default theta = 0.5 and at theta = {num(theta)} "
            f"(median error ~1e-3, the comparison point), pytreegrav at theta "
            f"{num(get(d, 'matched', 'pytreegrav_theta'))} and jaxfmm at order {num(get(d, 'matched', 'jaxfmm_p'))} "
-           "(both matched to the tree's median error at N = 1e4); errors are per-particle "
+           f"(both matched to the tree's median error at N = {num(get(d, 'matched', 'matched_at_n', default=10000))}); errors are per-particle "
            "|E - E_direct| / |E_direct| against an exact direct sum (at 2000 sampled targets for large N); "
            "memory: XLA's compiled size of the tree evaluation.", "",
            table(["geometry", "N", "direct (s)", "tree θ=0.5 (s)", "direct / tree", "median err.",

@@ -1,9 +1,13 @@
-"""A balanced binary tree on the Morton order, rebuilt from scratch inside jit.
+"""A balanced binary tree on the Hilbert order, rebuilt from scratch inside jit.
 
 Construction (fixed shapes, no Python recursion, no data-dependent sizes):
 
 1. Normalise positions into the unit cube of their bounding box (``morton.bounding_cube``) and
-   sort them along the Morton curve (``lax.sort``).
+   sort them along the Hilbert curve (``hilbert.hilbert_order``, ``lax.sort``). The Hilbert
+   curve, not the Z-curve: runs of equal count rarely end on a cell boundary, and on the
+   Z-curve the particles a run takes from the next cell can be far away; measured at N = 1e5
+   (uniform, leaves of 25) this made the mean leaf r^3 5.6x that of a cube (1.15x on the
+   Hilbert curve) and the tree 2-2.5x slower (3d and axisym) at the same error.
 2. Spread the sorted particles over ``G = 2**n_levels`` leaves of ``leaf_size`` slots, leaf g
    taking sorted particles [floor(g n / G), floor((g + 1) n / G)) (so leaves differ by at most
    one particle), and fill the spare slots of a leaf with zero-charge copies of its last
@@ -11,7 +15,7 @@ Construction (fixed shapes, no Python recursion, no data-dependent sizes):
 3. Level l (0 = root, L = ``n_levels`` = leaves) has ``2**l`` nodes; node k of level l holds the
    contiguous sorted slots [k n_pad / 2^l, (k + 1) n_pad / 2^l); its children are 2k and 2k + 1.
    Every node of a level holds the same number of particles, so the tree adapts to clustering
-   by construction: it is the linear octree (quadtree) of the Morton order cut by particle count
+   by construction: it is the linear octree (quadtree) of the curve order cut by particle count
    instead of by cell boundaries - each node is a run of the space-filling curve.
 4. Per node: the axis-aligned bounding box of its particles, its geometric centre (the
    expansion centre - never a centre of charge, undefined for a neutral cell), a radius bound
@@ -33,7 +37,8 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from .morton import bounding_cube, morton_order
+from .hilbert import hilbert_order
+from .morton import bounding_cube
 
 __all__ = ["TreeLayout", "Tree", "tree_layout", "build_tree", "upward", "slot_sources", "real_slots", "DEFAULT_LEAF_SIZE", "MAX_LEAF_SIZE"]
 
@@ -181,7 +186,7 @@ def build_tree(layout: TreeLayout, positions, charges, lengths=None, axisym: boo
         side = jnp.maximum(side, rmax)
         origin = origin.at[0].set(0.0)
     scale = jnp.where(side > 0, side, 1.0)
-    order = morton_order(positions, origin, side).astype(jnp.int32)
+    order = hilbert_order(positions, origin, side).astype(jnp.int32)
     n_pad, G, S, L = layout.n_pad, layout.n_leaves, layout.leaf_size, layout.n_levels
     src, is_pad = slot_sources(layout)
     perm = order[src]

@@ -3,7 +3,7 @@
 The same softened, kernel-smoothed field as the direct sum (``jaxspark.field.direct``),
 ``E_i = C sum_j Q_j pair_field(x_i, x_j)``, in O(N log N) work:
 
-1. **Tree** (``spatial_tree``): Morton sort inside jit, a balanced binary tree over the sorted
+1. **Tree** (``spatial_tree``): Hilbert-curve sort inside jit, a balanced binary tree over the sorted
    particles (fixed depth and node arrays for a given N), node bounding boxes; expansion centre
    = the geometric box centre (charges of both signs: a centre of charge is undefined).
 2. **Moments** (``multipole``): charge, dipole and second moment of every node (leaves from the
@@ -330,6 +330,17 @@ def _order_near_pairs(cfg: _Config, tree: Tree, A, B, length):
 # ------------------------------------------------------------------------------------------------
 # far field: moments, M2L over all levels at once (both ways), L2L, L2P
 # ------------------------------------------------------------------------------------------------
+def _compact_pairs(A, B, empty: int):
+    """(A, B) reordered so that the valid pairs (A < empty) come first, in their order: the
+    capacities leave empty slots at the end of every level's list, and the M2L chunks that hold
+    only empty slots are then skipped. A compaction by prefix sums, no sort."""
+    valid = A < empty
+    n_valid = jnp.sum(valid, dtype=jnp.int32)
+    pos = jnp.where(valid, _prefix_sum(valid) - 1, n_valid + _prefix_sum(~valid) - 1)
+    inv = jnp.zeros_like(pos).at[pos].set(jnp.arange(pos.shape[0], dtype=pos.dtype))
+    return A[inv], B[inv]
+
+
 def _far_sum(cfg: _Config, tree: Tree, far, length):
     lay = cfg.layout
     L, d, G, S = lay.n_levels, lay.dim, lay.n_leaves, lay.leaf_size
@@ -349,8 +360,7 @@ def _far_sum(cfg: _Config, tree: Tree, far, length):
         A, B = far[lev - 1]
         As.append(jnp.where(A >= 0, A + lev * G, n_rows))
         Bs.append(B + lev * G)
-    A = jnp.concatenate(As)
-    B = jnp.concatenate(Bs)
+    A, B = _compact_pairs(jnp.concatenate(As), jnp.concatenate(Bs), n_rows)
     mean_h = cfg.far.endswith("_mean")
     hm = jax.lax.stop_gradient(tree.hmean).reshape(n_rows) if mean_h else None
     P = A.shape[0]
@@ -384,14 +394,17 @@ def _far_sum(cfg: _Config, tree: Tree, far, length):
             return ring_m2l(ex, tA, sB, Mb, form="coulomb", reverse_moments=Ma)
         return ring_m2l(ex, tA, sB, Mb, form="plummer", length=pl, reverse_moments=Ma)
 
-    def body(own, ab):
+    def add_chunk(own, a, b):
         # node-major accumulator (n_rows, n_l): each scattered update is one contiguous row
         # (measured 4x cheaper on XLA:CPU than scattering columns of (n_l, n_rows))
-        a, b = ab
         la, lb = m2l_chunk(a, b)
         own = own.at[a].add(la.T, mode="drop")
-        own = own.at[jnp.where(a < n_rows, b, n_rows)].add(lb.T, mode="drop")
-        return own, None
+        return own.at[jnp.where(a < n_rows, b, n_rows)].add(lb.T, mode="drop")
+
+    def body(own, ab):
+        a, b = ab
+        # the pairs are compacted (valid first): chunks past the count are skipped
+        return jax.lax.cond(a[0] < n_rows, add_chunk, lambda own, a, b: own, own, a, b), None
 
     Ac, Bc = A.reshape(n_chunks, c), B.reshape(n_chunks, c)
     own0 = jnp.zeros((n_rows, ex.n_l), dtype)
