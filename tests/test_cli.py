@@ -500,8 +500,12 @@ def test_signal_writes_last_frame_and_exits_cleanly(fakes, capsys, tmp_path, sig
 
     fakes.iterate = interrupted
     out = str(tmp_path / "sig.h5")
+    # the handlers in force before the run: default_int_handler in a terminal, SIG_IGN for
+    # SIGINT when pytest was started in the background by a non-interactive shell
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     code, _, err = run_cli(["run", "walk", "--n-steps", "1000", "--out", out, "--no-progress"],
                            capsys)
+    after = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     assert code == 128 + sig, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert "interrupted at t = " in err and f"jaxspark run --resume {out}" in err
@@ -512,7 +516,7 @@ def test_signal_writes_last_frame_and_exits_cleanly(fakes, capsys, tmp_path, sig
     ck = io.load_checkpoint(io.checkpoint_path(out))
     assert int(ck.state.step) == 15  # the checkpoint is the last frame
     # the handlers are restored afterwards
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert after == before
 
 
 def test_sigkill_then_resume_is_bit_identical(fakes, capsys, tmp_path):

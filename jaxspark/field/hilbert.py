@@ -8,7 +8,7 @@ leaf radii 1.26x (median) and up to 13x those of an ideal cube, mean r^3 5.6x, w
 the near zone of the dual-tree walk by the same factor. The Hilbert curve is continuous
 (consecutive cells share a face), so a run that spills over takes particles from next to its
 own cell (the locality that Peano-Hilbert domain decompositions rely on, e.g. GADGET-2,
-Springel 2005, MNRAS 364, 1105, sec. 5.1).
+Springel 2005, MNRAS 364, 1105).
 
 Key: J. Skilling, "Programming the Hilbert curve", AIP Conf. Proc. 707, 381 (2004): the
 "axes to transpose" transform of the per-axis cell indices, then the same bit interleave as the
