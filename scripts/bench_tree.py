@@ -373,6 +373,7 @@ def timings(sizes, axis_sizes, theta_match, theta_pt, p_fmm, direct_max=(10**5, 
             if old_direct and (geometry, n) in old_direct:
                 row["direct_s"], when = old_direct[(geometry, n)]
                 row["direct_reused"] = f"direct sum not re-run: its time from the previous run ({when})"
+                row["direct_reused_from"] = when  # the run that measured it (not nested on reuse)
             elif n <= dmax:
                 row["direct_s"], _ = timeit(direct_fn(x, q, geometry, h), 1 if n > 10**4 else reps)
             else:
@@ -492,7 +493,7 @@ def main(argv=None):
         keep = {int(v) for v in args.reuse_direct}
         for r in old.get("timings", []):
             if r["geometry"] == "3d" and r["n"] in keep and r.get("direct_s") and not r.get("direct_extrapolated"):
-                old_direct[("3d", r["n"])] = (r["direct_s"], r.get("direct_reused") or old["machine"].get("date"))
+                old_direct[("3d", r["n"])] = (r["direct_s"], r.get("direct_reused_from") or old["machine"].get("date"))
     if args.reuse_error_table:
         old = json.loads(Path(args.out).read_text())
         rec["error_table"] = old["error_table"]

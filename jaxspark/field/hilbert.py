@@ -19,10 +19,9 @@ Morton key (``morton._interleave``), split into two uint32 words (works without 
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from .morton import BITS, _interleave, bounding_cube
+from .morton import _interleave, cell_halves, sort_by_keys
 
 __all__ = ["hilbert_transpose", "hilbert_keys", "hilbert_order"]
 
@@ -55,31 +54,12 @@ def hilbert_transpose(cells, bits: int):
 
 def hilbert_keys(positions, origin=None, side=None):
     """(hi, lo) uint32 Hilbert words of ``positions`` (N, d), d in {2, 3}, in the cube (origin, side)."""
-    x = jax.lax.stop_gradient(positions)
-    d = x.shape[1]
-    if d not in BITS:
-        raise ValueError(f"positions: Hilbert keys need 2 or 3 coordinates, got {d}")
-    if origin is None or side is None:
-        origin, side = bounding_cube(x)
-    bits = BITS[d]
-    half = bits // 2
-    n_cells = 2.0**bits
-    safe = jnp.where(side > 0, side, 1.0)
-    cell = jnp.clip(jnp.floor((x - origin) / safe * n_cells), 0.0, n_cells - 1.0)
-    # per-axis indices up to 30 bits: exact in uint32 (float -> int through the two halves)
-    top = jnp.floor(cell / 2.0**half)
-    bot = cell - top * 2.0**half
-    ints = [(top[:, k].astype(jnp.uint32) << half) | bot[:, k].astype(jnp.uint32) for k in range(d)]
-    T = hilbert_transpose(ints, bits)
+    top, bot, half = cell_halves(positions, origin, side, "Hilbert")
+    T = hilbert_transpose([(t << half) | b for t, b in zip(top, bot)], 2 * half)
     mask = jnp.uint32((1 << half) - 1)
-    hi = _interleave([t >> half for t in T])
-    lo = _interleave([t & mask for t in T])
-    return hi, lo
+    return _interleave([t >> half for t in T]), _interleave([t & mask for t in T])
 
 
 def hilbert_order(positions, origin=None, side=None):
     """Permutation (N,) int32 sorting ``positions`` along the Hilbert curve (ties: by index)."""
-    hi, lo = hilbert_keys(positions, origin, side)
-    idx = jnp.arange(hi.shape[0], dtype=jnp.int32)
-    _, _, perm = jax.lax.sort((hi, lo, idx), num_keys=2)
-    return perm
+    return sort_by_keys(*hilbert_keys(positions, origin, side))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["BITS", "bounding_cube", "morton_keys", "morton_order"]
+__all__ = ["BITS", "bounding_cube", "cell_halves", "sort_by_keys", "morton_keys", "morton_order"]
 
 BITS = {2: 30, 3: 20}
 
@@ -63,12 +63,15 @@ def bounding_cube(positions):
     return lo, jnp.max(hi - lo)
 
 
-def morton_keys(positions, origin=None, side=None):
-    """(hi, lo) uint32 Morton words of ``positions`` (N, d), d in {2, 3}, in the cube (origin, side)."""
+def cell_halves(positions, origin=None, side=None, curve: str = "Morton"):
+    """Per-axis cell indices of ``positions`` (N, d), d in {2, 3}, on a ``2**BITS[d]`` grid of the
+    cube (origin, side), as (top, bot, half): uint32 lists of the top and bottom ``half`` bits
+    of each axis (split in float, so that no uint32 product overflows). Shared by the Morton and
+    Hilbert keys (``curve`` names the key in the error)."""
     x = jax.lax.stop_gradient(positions)
     d = x.shape[1]
     if d not in BITS:
-        raise ValueError(f"positions: Morton keys need 2 or 3 coordinates, got {d}")
+        raise ValueError(f"positions: {curve} keys need 2 or 3 coordinates, got {d}")
     if origin is None or side is None:
         origin, side = bounding_cube(x)
     bits = BITS[d]
@@ -77,19 +80,26 @@ def morton_keys(positions, origin=None, side=None):
     safe = jnp.where(side > 0, side, 1.0)
     u = (x - origin) / safe  # in [0, 1]
     cell = jnp.clip(jnp.floor(u * n_cells), 0.0, n_cells - 1.0)
-    # split each cell index into top and bottom halves without uint32 overflow in float
     top = jnp.floor(cell / 2.0**half)
     bot = cell - top * 2.0**half
     top = top.astype(jnp.uint32)
     bot = bot.astype(jnp.uint32)
-    hi = _interleave([top[:, k] for k in range(d)])
-    lo = _interleave([bot[:, k] for k in range(d)])
-    return hi, lo
+    return [top[:, k] for k in range(d)], [bot[:, k] for k in range(d)], half
+
+
+def sort_by_keys(hi, lo):
+    """Permutation (N,) int32 sorting by the two-word key (hi, lo) (ties: by index)."""
+    idx = jnp.arange(hi.shape[0], dtype=jnp.int32)
+    _, _, perm = jax.lax.sort((hi, lo, idx), num_keys=2)
+    return perm
+
+
+def morton_keys(positions, origin=None, side=None):
+    """(hi, lo) uint32 Morton words of ``positions`` (N, d), d in {2, 3}, in the cube (origin, side)."""
+    top, bot, _ = cell_halves(positions, origin, side, "Morton")
+    return _interleave(top), _interleave(bot)
 
 
 def morton_order(positions, origin=None, side=None):
     """Permutation (N,) int32 sorting ``positions`` along the Morton curve (ties: by index)."""
-    hi, lo = morton_keys(positions, origin, side)
-    idx = jnp.arange(hi.shape[0], dtype=jnp.int32)
-    _, _, perm = jax.lax.sort((hi, lo, idx), num_keys=2)
-    return perm
+    return sort_by_keys(*morton_keys(positions, origin, side))
