@@ -25,6 +25,12 @@ Parts (float64, SI; particles in a 1 mm cube, charges of both signs 3:1, 1e-15 C
 3. Speed-accuracy curves at N = 1e4 and 1e5 (median error vs time, one curve per method; the
    theta / p compared in part 2 are matched on the 1e5 curve, the issue's comparison point)
    and the crossover N where the tree becomes faster than the direct sum (log-log interpolation).
+   Two tree curves: one opening angle for every level, and angles shrinking with node size
+   (theta_decay = 0.1); the comparison point takes the faster of the two at median ~1e-3, and
+   pytreegrav's time is also interpolated (log-log, same run) to exactly the tree's error.
+4. ``--extra-size 1e6``: a short same-run curve at one large N (the tree with theta_decay at
+   --extra-thetas, pytreegrav at theta 0.65 / 0.7), merged into the json with the equal-error
+   ratios (the angle matched at 1e5 is more accurate than needed at 1e6).
 
 The machine may be shared: the load average is recorded and timings are then noisy.
 """
@@ -58,6 +64,7 @@ QE = 1e-15
 THETAS = (0.3, 0.5, 0.7, 1.0)
 ERROR_TABLE_LEAF = 8
 TARGET_MEDIAN = 1e-3  # the issue's comparison point: equal median error 1e-3
+DECAY = 0.1  # theta_decay of the "tree_decay" curve (angles shrink 2^-0.1 per level upwards)
 N_TARGETS = 2000  # sampled targets of the exact reference at large N
 
 
@@ -160,12 +167,13 @@ def timing_cloud(geometry, n, seed=1):
     return x, mixed_charges(rng, n), h
 
 
-def tree_fn(x, q, geometry, h, theta, memory=None):
-    """The jitted tree evaluation (planned static capacity, tree rebuilt each call); with a
-    ``memory`` dict, also store XLA's compiled memory analysis of it there [MiB]."""
-    cap = T.plan_capacity(x, geometry=geometry, kernel="cubic", h=h, theta=theta)
+def tree_fn(x, q, geometry, h, theta, memory=None, decay=0.0):
+    """The jitted tree evaluation (planned static capacity, tree rebuilt each call; opening
+    angle theta at the leaves, ``decay`` = theta_decay); with a ``memory`` dict, also store
+    XLA's compiled memory analysis of it there [MiB]."""
+    cap = T.plan_capacity(x, geometry=geometry, kernel="cubic", h=h, theta=theta, theta_decay=decay)
     f = jax.jit(lambda x, q: T.tree_electric_field(x, q, geometry=geometry, kernel="cubic", h=h, theta=theta,
-                                                   capacity=cap))
+                                                   capacity=cap, theta_decay=decay))
     xj, qj = jnp.asarray(x), jnp.asarray(q)
     if memory is not None:
         try:
@@ -317,6 +325,17 @@ def match(errors: dict, target: float):
     return min(pool, key=lambda k: abs(math.log(pool[k] / target)))
 
 
+def interpolate_time(curve, median):
+    """Time at ``median`` error on a (time, median) curve, log-log between its two bracketing
+    points (None outside the curve)."""
+    pts = sorted((c["median"], c["time_s"]) for c in curve if "time_s" in c)
+    for (e0, t0), (e1, t1) in zip(pts, pts[1:]):
+        if e0 <= median <= e1 and e1 > e0:
+            s = math.log(median / e0) / math.log(e1 / e0)
+            return math.exp(math.log(t0) + s * (math.log(t1) - math.log(t0)))
+    return None
+
+
 def speed_accuracy(n, quick):
     """Curves at N = n (3d): tree over theta, pytreegrav over theta, jaxfmm over p (at N > 1e4
     without the slowest, most accurate points: theta 0.3, p = 3 far from the 1e-3 target)."""
@@ -325,10 +344,13 @@ def speed_accuracy(n, quick):
     err = lambda E: stats(rel_err(np.asarray(E)[idx], Eref))  # noqa: E731
     reps = 3
     big = n > 10**4
-    curves = {"tree": [], "pytreegrav": [], "jaxfmm": [], "n": n}
+    curves = {"tree": [], "tree_decay": [], "pytreegrav": [], "jaxfmm": [], "n": n, "decay": DECAY}
     for th in ((0.5, 0.7) if quick else (0.3, 0.5, 0.6, 0.65, 0.7, 0.8, 1.0)[big:]):
         t, E = timeit(tree_fn(x, q, "3d", h, th), reps)
         curves["tree"].append({"theta": th, "time_s": t, **err(E)})
+    for th in ((0.7, 0.8) if quick else (0.6, 0.7, 0.74, 0.76, 0.8, 0.9, 1.0)[big:]):
+        t, E = timeit(tree_fn(x, q, "3d", h, th, decay=DECAY), reps)
+        curves["tree_decay"].append({"theta": th, "theta_decay": DECAY, "time_s": t, **err(E)})
     for th in ((0.5, 0.65) if quick else (0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.8, 1.0)[big:]):
         t, E = timeit(pytreegrav_fn(x, q, h, th), reps)
         curves["pytreegrav"].append({"theta": th, "time_s": t, **err(E)})
@@ -340,7 +362,7 @@ def speed_accuracy(n, quick):
         except Exception as exc:  # noqa: BLE001 - record, do not hide
             curves["jaxfmm"].append({"p": p, "error": repr(exc)[:300]})
     for k, v in curves.items():
-        if k == "n":
+        if k in ("n", "decay"):
             continue
         print("curve", k, [(c.get("theta", c.get("p")), round(c.get("time_s", float("nan")), 4),
                             "%.1e" % c.get("median", float("nan"))) for c in v], flush=True)
@@ -357,7 +379,7 @@ def _extrapolated_direct(rows, geometry, n):
 
 
 def timings(sizes, axis_sizes, theta_match, theta_pt, p_fmm, direct_max=(10**5, 10**4), fmm_max=10**5,
-            on_row=None, old_direct=None):
+            on_row=None, old_direct=None, decay_match=0.0):
     """Rows per (geometry, N): direct, tree at theta 0.5 and theta_match, pytreegrav, jaxfmm;
     ``on_row(rows)`` after each row (the caller saves partial results). ``old_direct``:
     {(geometry, n): (seconds, date)} direct times to reuse instead of re-running (labelled)."""
@@ -379,13 +401,15 @@ def timings(sizes, axis_sizes, theta_match, theta_pt, p_fmm, direct_max=(10**5, 
             else:
                 row["direct_s"] = _extrapolated_direct(rows, geometry, n)
                 row["direct_extrapolated"] = "N^2 from the largest measured size (not run: too slow here)"
-            for th in sorted({0.5, theta_match}):
+            runs = [("tree", 0.5, 0.0)]
+            if (theta_match, decay_match) != (0.5, 0.0):
+                runs.append(("tree_matched", theta_match, decay_match))
+            for key, th, dc in runs:
                 mem = {}
-                t, E = timeit(tree_fn(x, q, geometry, h, th, memory=mem), reps)
-                key = "tree" if th == 0.5 else "tree_matched"
+                t, E = timeit(tree_fn(x, q, geometry, h, th, memory=mem, decay=dc), reps)
                 row[f"{key}_s"], row[f"{key}_err"], row[f"{key}_memory"] = t, err(E), mem
                 if key == "tree_matched":
-                    row["tree_matched_theta"] = th
+                    row["tree_matched_theta"], row["tree_matched_theta_decay"] = th, dc
             if geometry == "3d":
                 tp, E = timeit(pytreegrav_fn(x, q, h, theta_pt), reps)
                 row["pytreegrav_s"], row["pytreegrav_err"], row["pytreegrav_theta"] = tp, err(E), theta_pt
@@ -433,11 +457,11 @@ def figure(curve_sets, rows, path):
 
     fig, axes = plt.subplots(1, len(curve_sets), figsize=(6 * len(curve_sets), 4.2), squeeze=False)
     for ax, curves in zip(axes[0], curve_sets):
-        for name, style in (("tree", "o-"), ("pytreegrav", "s--"), ("jaxfmm", "^-.")):
-            pts = [c for c in curves[name] if "time_s" in c]
+        labels = {"tree": "tree (jaxspark)", "tree_decay": f"tree, theta_decay {curves.get('decay', DECAY)} (jaxspark)"}
+        for name, style in (("tree", "o-"), ("tree_decay", "o:"), ("pytreegrav", "s--"), ("jaxfmm", "^-.")):
+            pts = [c for c in curves.get(name, []) if "time_s" in c]
             if pts:
-                ax.loglog([c["time_s"] for c in pts], [c["median"] for c in pts], style,
-                          label=f"{name}" + (" (jaxspark)" if name == "tree" else ""))
+                ax.loglog([c["time_s"] for c in pts], [c["median"] for c in pts], style, label=labels.get(name, name))
         d = [r for r in rows if r["geometry"] == "3d" and r["n"] == curves["n"] and r.get("direct_s")]
         if d:
             ax.axvline(d[0]["direct_s"], color="k", lw=1, ls=":", label="direct (exact)")
@@ -466,10 +490,17 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "docs/benchmarks/tree.json"))
     ap.add_argument("--fig", default=str(ROOT / "docs/figures/tree_speed_accuracy.png"))
     ap.add_argument("--crossover", default=str(ROOT / "jaxspark/field/crossover.json"))
+    ap.add_argument("--extra-size", type=float, default=None,
+                    help="only add a short curve at this 3d N to the existing --out json (tree with theta_decay "
+                         "over --extra-thetas, pytreegrav at theta 0.65 and 0.7, same run): the angle matched at "
+                         "1e5 is not the one matched at this N")
+    ap.add_argument("--extra-thetas", type=float, nargs="*", default=[0.85, 0.95])
     ap.add_argument("--finish", action="store_true",
                     help="only derive the crossovers, ratios and figure from the existing --out json "
                          "(a run cut short: its rows so far)")
     args = ap.parse_args(argv)
+    if args.extra_size:
+        return extra_curve(args)
     if args.finish:
         rec = json.loads(Path(args.out).read_text())
         if rec.get("partial"):
@@ -511,13 +542,32 @@ def main(argv=None):
     n_curve = curves["n"]
     # the comparison point: the tree theta whose median error is closest to 1e-3 (not above
     # 1.25e-3), and the pytreegrav theta / jaxfmm p with the median error closest to the tree's
-    theta_match = match({c["theta"]: c["median"] for c in curves["tree"]}, TARGET_MEDIAN)
-    target = next(c["median"] for c in curves["tree"] if c["theta"] == theta_match)
+    # on each tree curve (one angle; angles shrinking with node size) the matched point, then the
+    # faster of the two at its point
+    cands = []
+    for name in ("tree", "tree_decay"):
+        pts = curves.get(name) or []
+        if pts:
+            th = match({c["theta"]: c["median"] for c in pts}, TARGET_MEDIAN)
+            c = next(c for c in pts if c["theta"] == th)
+            cands.append((c["time_s"] if c["median"] <= 1.25 * TARGET_MEDIAN else math.inf, name, c))
+    _, tree_curve, best = min(cands, key=lambda t: t[0])
+    theta_match, decay_match = best["theta"], best.get("theta_decay", 0.0)
+    target = best["median"]
     theta_pt = match({c["theta"]: c["median"] for c in curves["pytreegrav"]}, target)
     fmm_ok = {c["p"]: c["median"] for c in curves["jaxfmm"] if "median" in c}
     p_fmm = match(fmm_ok, target) if fmm_ok else 4
-    rec["matched"] = {"target": TARGET_MEDIAN, "tree_theta": theta_match, "tree_median": target,
-                      "pytreegrav_theta": theta_pt, "jaxfmm_p": p_fmm, "matched_at_n": n_curve}
+    rec["matched"] = {"target": TARGET_MEDIAN, "tree_theta": theta_match, "tree_theta_decay": decay_match,
+                      "tree_curve": tree_curve, "tree_median": target, "tree_time_s": best["time_s"],
+                      "pytreegrav_theta": theta_pt, "jaxfmm_p": p_fmm, "matched_at_n": n_curve,
+                      "candidates": {name: {"theta": c["theta"], "median": c["median"], "time_s": c["time_s"]}
+                                     for _, name, c in cands}}
+    # pytreegrav's time at exactly the tree's median error, interpolated (log-log) on its curve of
+    # the same run: the pairwise ratio compares at two nearby but unequal errors
+    t_pt = interpolate_time(curves["pytreegrav"], target)
+    if t_pt is not None:
+        rec["matched"]["pytreegrav_interpolated_s"] = t_pt
+        rec["matched"]["tree_over_pytreegrav_interpolated"] = best["time_s"] / t_pt
     sizes = [int(v) for v in args.sizes] if args.sizes else ([10**3, 10**4] if args.quick else [10**3, 10**4, 10**5, 10**6])
     axis = [int(v) for v in args.axis_sizes] if args.axis_sizes else ([10**3, 10**4] if args.quick else [10**3, 10**4, 10**5])
     rec["timings"] = []
@@ -531,7 +581,8 @@ def main(argv=None):
         rec["timings"] = kept + rows
         save()
 
-    rec["timings"] = kept + timings(sizes, axis, theta_match, theta_pt, p_fmm, on_row=on_row, old_direct=old_direct)
+    rec["timings"] = kept + timings(sizes, axis, theta_match, theta_pt, p_fmm, on_row=on_row, old_direct=old_direct,
+                                    decay_match=decay_match)
     rec.pop("partial")
     rec["skipped"] = {
         "direct": "3d N = 1e6 and axisym N = 1e5 direct sums not run (1e12 pairs; 1e10 elliptic-integral pairs): "
@@ -539,6 +590,36 @@ def main(argv=None):
         "jaxfmm 1e6": "not run: its host setup + compile took minutes at 1e5 on this machine",
     }
     finish(rec, args, t_start)
+
+
+def extra_curve(args) -> None:
+    """A short same-run curve at one large N (tree with theta_decay = DECAY, pytreegrav), merged
+    into the existing json as speed_accuracy_extra[N] with the equal-error ratio."""
+    t0 = time.time()
+    n = int(args.extra_size)
+    rec = json.loads(Path(args.out).read_text())
+    x, q, h = timing_cloud("3d", n)
+    idx, Eref = sampled_reference(x, q, "3d", h)
+    err = lambda E: stats(rel_err(np.asarray(E)[idx], Eref))  # noqa: E731
+    reps = 2
+    cur = {"n": n, "decay": DECAY, "tree_decay": [], "pytreegrav": [], "machine": machine()}
+    for th in args.extra_thetas:
+        t, E = timeit(tree_fn(x, q, "3d", h, th, decay=DECAY), reps)
+        cur["tree_decay"].append({"theta": th, "theta_decay": DECAY, "time_s": t, **err(E)})
+    for th in (0.65, 0.7):
+        t, E = timeit(pytreegrav_fn(x, q, h, th), reps)
+        cur["pytreegrav"].append({"theta": th, "time_s": t, **err(E)})
+    ratios = {}
+    for c in cur["tree_decay"]:
+        tp = interpolate_time(cur["pytreegrav"], c["median"])
+        if tp is not None:
+            ratios[str(c["theta"])] = {"median": c["median"], "tree_s": c["time_s"], "pytreegrav_interpolated_s": tp,
+                                       "tree_over_pytreegrav_interpolated": c["time_s"] / tp}
+    cur["equal_error_ratios"] = ratios
+    cur["wall_s"] = time.time() - t0
+    rec.setdefault("speed_accuracy_extra", {})[str(n)] = cur
+    Path(args.out).write_text(json.dumps(rec, indent=1))
+    print(json.dumps(cur, indent=1))
 
 
 def finish(rec: dict, args, t_start: float) -> None:

@@ -146,11 +146,36 @@ def t_field(bench: str) -> str:
     return "\n".join(out)
 
 
+def extra_sentence(d: dict) -> str:
+    """The equal-error ratios of the extra same-run curves at large N (bench_tree --extra-size)."""
+    out = ""
+    for n, cur in sorted((get(d, "speed_accuracy_extra") or {}).items(), key=lambda kv: float(kv[0])):
+        parts = [f"theta {k}, theta_decay {num(cur.get('decay'))}: {num(v.get('tree_s'))} s at median "
+                 f"{num(v.get('median'), 2)}, pytreegrav interpolated {num(v.get('pytreegrav_interpolated_s'))} s, "
+                 f"ratio {num(v.get('tree_over_pytreegrav_interpolated'))}"
+                 for k, v in (cur.get("equal_error_ratios") or {}).items()]
+        if parts:
+            out += f" At N = {num(float(n))} (a short same-run curve, angles chosen there): " + "; ".join(parts) + "."
+    return out
+
+
+def matched_cell(r: dict, theta, decay) -> str:
+    """The row's matched-tree time, with its own angle where it differs from the column's (rows
+    kept from an earlier run)."""
+    cell = num(r.get("tree_matched_s"))
+    rt, rd = r.get("tree_matched_theta"), r.get("tree_matched_theta_decay") or 0.0
+    if rt is not None and (rt, rd) != (theta, decay):
+        cell += f" (θ={num(rt)}" + (f", theta_decay {num(rd)}" if rd else "") + ")"
+    return cell
+
+
 def t_tree(bench: str) -> str:
     d = load("tree.json", bench)
     if d is None:
         return missing("tree.json", "python scripts/bench_tree.py")
     theta = get(d, "matched", "tree_theta", default=0.5)
+    decay = get(d, "matched", "tree_theta_decay", default=0.0) or 0.0
+    tlabel = f"θ={num(theta)}" + (f", theta_decay {num(decay)}" if decay else "")
     rows = []
     for r in get(d, "timings", default=[]) or []:
         if not isinstance(r, dict):
@@ -160,18 +185,24 @@ def t_tree(bench: str) -> str:
         dcell = num(td) if not r.get("direct_extrapolated") or td is None else f"~{num(td)} (extrap.)"
         mem = get(r, "tree_matched_memory", "total_MiB") or get(r, "tree_memory", "total_MiB")
         rows.append([r.get("geometry", "–"), num(r.get("n")), dcell, num(tt), num(speed),
-                     num(get(r, "tree_err", "median"), 2), num(r.get("tree_matched_s")),
+                     num(get(r, "tree_err", "median"), 2), matched_cell(r, theta, decay),
                      num(get(r, "tree_matched_err", "median"), 2), num(r.get("pytreegrav_s")),
                      num(get(r, "pytreegrav_err", "median"), 2), num(r.get("tree_matched_over_pytreegrav")),
                      num(r.get("jaxfmm_s")), num(mem)])
-    out = [f"Time per field evaluation: the tree at the default theta = 0.5 and at theta = {num(theta)} "
-           f"(median error ~1e-3, the comparison point), pytreegrav at theta "
+    out = [f"Time per field evaluation: the tree at the default theta = 0.5 and at {tlabel} "
+           f"(median error ~1e-3, the comparison point; the faster of the tree's two curves there), pytreegrav at theta "
            f"{num(get(d, 'matched', 'pytreegrav_theta'))} and jaxfmm at order {num(get(d, 'matched', 'jaxfmm_p'))} "
            f"(both matched to the tree's median error at N = {num(get(d, 'matched', 'matched_at_n', default=10000))}); errors are per-particle "
            "|E - E_direct| / |E_direct| against an exact direct sum (at 2000 sampled targets for large N); "
-           "memory: XLA's compiled size of the tree evaluation.", "",
+           "memory: XLA's compiled size of the tree evaluation."
+           + (f" On the N = {num(get(d, 'matched', 'matched_at_n'))} curves of the same run, pytreegrav interpolated to the "
+              f"tree's median error ({num(get(d, 'matched', 'tree_median'), 2)}) takes "
+              f"{num(get(d, 'matched', 'pytreegrav_interpolated_s'))} s: tree / pytreegrav = "
+              f"{num(get(d, 'matched', 'tree_over_pytreegrav_interpolated'))}."
+              if get(d, "matched", "tree_over_pytreegrav_interpolated") is not None else "")
+           + extra_sentence(d), "",
            table(["geometry", "N", "direct (s)", "tree θ=0.5 (s)", "direct / tree", "median err.",
-                  f"tree θ={num(theta)} (s)", "median err.", "pytreegrav (s)", "median err.",
+                  f"tree {tlabel} (s)", "median err.", "pytreegrav (s)", "median err.",
                   "tree / pytreegrav", "jaxfmm (s)", "tree memory (MiB)"], rows)]
     et = get(d, "error_table")
     if isinstance(et, dict) and et:

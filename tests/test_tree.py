@@ -273,8 +273,19 @@ def test_error_falls_with_theta_3d(cube3d):
     x, rng = cube3d
     q = _charges(rng, N, "mixed")
     Ed = electric_field(x, q)
-    med = [np.median(_rel_err(T.tree_electric_field(x, q, theta=t), Ed)) for t in (1.0, 0.7, 0.5, 0.3)]
+    thetas = (1.0, 0.7, 0.5, 0.3)
+    cap = _shared_capacity(x, [dict(theta=t) for t in thetas])  # one compiled program for all
+    med = [np.median(_rel_err(T.tree_electric_field(x, q, theta=t, capacity=cap), Ed)) for t in thetas]
     assert all(a > b for a, b in zip(med, med[1:])), med
+
+
+def _shared_capacity(x, settings):
+    """A capacity holding the lists of every setting (the per-level maximum of their plans), so
+    that one compiled tree serves them all (theta is a traced argument; spare slots change
+    nothing, test_spare_capacity_changes_nothing)."""
+    caps = [T.plan_capacity(x, **kw) for kw in settings]
+    return T.TreeCapacity(tuple(max(c.far[l] for c in caps) for l in range(len(caps[0].far))),
+                          tuple(max(c.near[l] for c in caps) for l in range(len(caps[0].near))))
 
 
 @pytest.mark.slow  # ~20-30 s of compiles; the default suite keeps the accuracy tests
@@ -331,6 +342,46 @@ def test_spare_capacity_changes_nothing():
     E2 = T.tree_electric_field(x, q, capacity=spare, **kw)
     assert int(np.asarray(info.counts_far).sum()) > 2 * 1024 and len(planned.far) == lay.n_levels + 1
     assert np.max(_rel_err(E2, E1)) < 1e-12
+
+
+def test_level_thetas():
+    """theta_l = theta 2^(-g (L - l)): theta at the leaves, smaller upwards; g = 0: one angle."""
+    np.testing.assert_allclose(T.level_thetas(0.8, 0.1, 3), 0.8 * 2.0 ** (-0.1 * np.array([3, 2, 1, 0])), rtol=1e-15)
+    np.testing.assert_array_equal(T.level_thetas(0.5, 0.0, 4), np.full(5, 0.5))
+
+
+def test_theta_decay_lowers_the_error_at_a_fixed_leaf_angle(cube3d):
+    """Nodes holding more particles opened at smaller angles (theta_decay > 0): at the same leaf
+    angle more pairs are split above the leaves, so the error falls and the far lists grow."""
+    x, rng = cube3d
+    q = _charges(rng, N, "mixed")
+    Ed = electric_field(x, q)
+    cap = _shared_capacity(x, [dict(theta=0.8), dict(theta=0.8, theta_decay=0.3)])
+    E0, i0 = T.tree_electric_field(x, q, theta=0.8, return_info=True, capacity=cap)
+    E1, i1 = T.tree_electric_field(x, q, theta=0.8, theta_decay=0.3, return_info=True, capacity=cap)
+    e0, e1 = np.median(_rel_err(E0, Ed)), np.median(_rel_err(E1, Ed))
+    assert e1 < 0.95 * e0, (e0, e1)  # measured 4.75e-3 vs 5.29e-3 (the leaf level dominates at N = 1000)
+    assert np.asarray(i1.counts_far).sum() > np.asarray(i0.counts_far).sum()
+
+
+@pytest.mark.slow  # ~20 s: compiles the traced default capacity
+def test_theta_decay_inside_jit_default_capacity(cube3d):
+    """Inside jit the traced default capacity (k(theta_l) per level) holds the lists of the
+    per-level angles and gives the eager field."""
+    x, rng = cube3d
+    q = _charges(rng, N, "mixed")
+    E1 = T.tree_electric_field(x, q, theta=0.8, theta_decay=0.3)
+    f = jax.jit(lambda x, q: T.tree_electric_field(x, q, theta=0.8, theta_decay=0.3, return_info=True))
+    Ej, ij = f(jnp.asarray(x), jnp.asarray(q))
+    assert not bool(ij.overflow)
+    np.testing.assert_allclose(np.asarray(Ej), np.asarray(E1), rtol=1e-12, atol=1e-12 * np.abs(np.asarray(E1)).max())
+
+
+@pytest.mark.parametrize("decay", [-0.1, float("nan"), 1.5, "fast"])
+def test_bad_theta_decay(decay):
+    x = np.random.default_rng(0).random((50, 3))
+    with pytest.raises(ValueError, match="theta_decay"):
+        T.tree_electric_field(x, np.ones(50), theta_decay=decay)
 
 
 @pytest.mark.slow  # ~20-30 s of compiles; the default suite keeps the accuracy tests

@@ -5,8 +5,9 @@ pair acts both ways (A on B and B on A). Starting from the root pair (0, 0), eac
 level l is split into its child pairs (2A + i, 2B + j) of level l + 1 (for A == B the mirror
 child (2A + 1, 2A) is dropped). A child pair is **far** (multipole-to-local both ways) when
 
-    r_A + r_B < theta * |c_A - c_B|                                    (1)
+    r_A + r_B < theta_l * |c_A - c_B|                                  (1)
 
+(theta_l: the opening angle of level l, one value or one per level)
 and, for compact-support softened kernels (support radius ``support * h``), its closest
 particles are beyond the support, so that its far field is exactly the bare kernel:
 
@@ -89,12 +90,12 @@ def _mac(dist, rs, theta, support, hm):
 def interaction_lists(centres, radii, hmax, theta, support, caps_far, caps_near) -> InteractionLists:
     """Symmetric far lists of every level and the near leaf list (module docstring).
 
-    centres (L+1, G, d), radii (L+1, G), hmax (L+1, G) | scalar | None; theta > 0;
+    centres (L+1, G, d), radii (L+1, G), hmax (L+1, G) | scalar | None; theta > 0, a scalar or (L+1,) per level;
     support: kernel support in units of h (0 disables condition (2)).
     """
     L = centres.shape[0] - 1
     dtype = centres.dtype
-    theta = jnp.asarray(theta, dtype)
+    theta = jnp.broadcast_to(jnp.asarray(theta, dtype), (L + 1,))  # per level
     per_node_h = hmax is not None and jnp.ndim(hmax) == 2
     far = []
     counts_far = [jnp.int32(0)]
@@ -117,7 +118,7 @@ def interaction_lists(centres, radii, hmax, theta, support, caps_far, caps_near)
             dist = jnp.sqrt(jnp.sum((c[:, None, :] - c[None, :, :]) ** 2, axis=-1))
             rs = r[:, None] + r[None, :]
             hm = jnp.maximum(h[:, None], h[None, :]) if per_node_h else h
-            ok = _mac(dist, rs, theta, support, hm)
+            ok = _mac(dist, rs, theta[lev], support, hm)
             acc = valid & ok
             nxt = valid & ~ok
             if is_dense(lev, caps_far, caps_near):
@@ -155,7 +156,7 @@ def interaction_lists(centres, radii, hmax, theta, support, caps_far, caps_near)
             dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1)).reshape(-1)
             rs = (ra[:, :, None, d] + rb[:, None, :, d]).reshape(-1)
             hm = jnp.maximum(ra[:, :, None, d + 1], rb[:, None, :, d + 1]).reshape(-1) if per_node_h else h
-            ok = _mac(dist, rs, theta, support, hm)
+            ok = _mac(dist, rs, theta[lev], support, hm)
             i2 = jnp.array([0, 0, 1, 1], jnp.int32)
             j2 = jnp.array([0, 1, 0, 1], jnp.int32)
             A = (2 * nA[:, None] + i2[None, :]).reshape(-1)
@@ -195,14 +196,16 @@ def interaction_lists(centres, radii, hmax, theta, support, caps_far, caps_near)
     return InteractionLists(tuple(far), near, jnp.stack(counts_far), jnp.stack(counts_near), overflow)
 
 
-def count_pairs_host(centres, radii, hmax, theta: float, support: float):
-    """Exact far / near slot counts per level (as ``interaction_lists`` needs them), on the host
-    with numpy, without capacities. Returns two int64 arrays of length L + 1."""
+def count_pairs_host(centres, radii, hmax, theta, support: float):
+    """Exact far / near slot counts per level (as ``interaction_lists`` needs them; theta a scalar
+    or one angle per level), on the host with numpy, without capacities. Returns two int64
+    arrays of length L + 1."""
     c_all = np.asarray(centres)
     r_all = np.asarray(radii)
     h_all = None if hmax is None else np.asarray(hmax)
     per_node_h = h_all is not None and h_all.ndim == 2
     L = c_all.shape[0] - 1
+    th = np.broadcast_to(np.asarray(theta, float), (L + 1,))
     cf, cn = [0], [1]
     A = np.zeros(1, np.int64)
     B = np.zeros(1, np.int64)
@@ -214,7 +217,7 @@ def count_pairs_host(centres, radii, hmax, theta: float, support: float):
         c, r = c_all[lev], r_all[lev]
         dist = np.sqrt(np.sum((c[A4] - c[B4]) ** 2, axis=-1))
         rs = r[A4] + r[B4]
-        ok = rs < theta * dist
+        ok = rs < th[lev] * dist
         if support and h_all is not None:
             hm = np.maximum(h_all[lev][A4], h_all[lev][B4]) if per_node_h else h_all
             ok &= dist - rs >= support * hm

@@ -14,7 +14,17 @@ The same softened, kernel-smoothed field as the direct sum (``jaxspark.field.dir
    kernels a far pair must also be separated by more than the support, so the far field is
    *exactly* the bare Coulomb (or bare ring) field and the softening is an exact near-field
    correction. Fixed capacities; overflow is detected, never silent (see below).
-4. **Far field**: multipole -> local (Taylor) expansion at the target node, total order 3
+   Optionally the angle shrinks with node size (``theta_decay`` = g): a node of level l holds
+   n_l = n_leaf 2^(L - l) particles and is tested with theta_l = theta (n_l / n_leaf)^-g, i.e.
+   theta at the leaves and 2^-g smaller per level upwards. At a fixed angle the M2L error of a
+   far pair grows with the node's charge, ~ n^(1/3) theta^(p+3) (charge ~ n, distance ~
+   n^(1/3) / theta), so every level adds a similar error and deep trees lose accuracy level by
+   level; a size-dependent angle (after W. Dehnen, J. Comput. Phys. 179, 27 (2002), whose
+   theta depends on the node mass) evens this out. Measured (3d, uniform, cubic kernel, 2 CPU
+   cores, scripts/bench_tree.py): at N = 1e5, g = 0.1 and theta 0.76 give median error 9.8e-4
+   in 1.03 s against 1.0e-3 in 1.07 s at g = 0, theta 0.7 (3-10 % over repeated runs); at
+   N = 1e4 it is 5-25 % slower at equal error (few levels to even out), so the default is g = 0.
+4. **Far field**: multipole -> local (Taylor) expansion at the target node, total order p (default 4)
    (``multipole.m2l_radial`` for 3-D radial Green's functions; ``ring_multipole.ring_m2l`` for
    rings, derivatives of the elliptic-integral kernel by autodiff), shifted down the tree (L2L)
    and evaluated at the particles (L2P).
@@ -79,6 +89,7 @@ __all__ = [
     "TreeInfo",
     "default_capacity",
     "plan_capacity",
+    "level_thetas",
     "TREE_GEOMETRIES",
 ]
 
@@ -106,12 +117,14 @@ class TreeCapacity:
     near: tuple
 
     @staticmethod
-    def from_factors(layout: TreeLayout, k_far: float, k_near: float) -> "TreeCapacity":
-        """min(4^l, ceil(k * 2^l)) slots per level (k pairs per node)."""
+    def from_factors(layout: TreeLayout, k_far, k_near) -> "TreeCapacity":
+        """min(4^l, ceil(k * 2^l)) slots per level (k pairs per node; a float, or one per level)."""
         L = layout.n_levels
+        kf = np.broadcast_to(np.asarray(k_far, float), (L + 1,))
+        kn = np.broadcast_to(np.asarray(k_near, float), (L + 1,))
         dense = [4**l <= _DENSE_PAIRS for l in range(L + 1)]
-        far = tuple(4**l if dense[l] else int(min(4**l, math.ceil(k_far * 2**l))) for l in range(L + 1))
-        near = tuple(4**l if dense[l] else int(min(4**l, math.ceil(k_near * 2**l))) for l in range(L + 1))
+        far = tuple(4**l if dense[l] else int(min(4**l, math.ceil(kf[l] * 2**l))) for l in range(L + 1))
+        near = tuple(4**l if dense[l] else int(min(4**l, math.ceil(kn[l] * 2**l))) for l in range(L + 1))
         return TreeCapacity(far, near)
 
     @staticmethod
@@ -144,11 +157,19 @@ def _ladder(x: float) -> int:
     return int(math.ceil(2.0 ** (k / 2.0)))
 
 
-def default_capacity(layout: TreeLayout, theta: float) -> TreeCapacity:
-    """The default capacity for ``theta`` (k(theta) pairs per node, see ``_DEFAULT_K``)."""
+def default_capacity(layout: TreeLayout, theta: float, theta_decay: float = 0.0) -> TreeCapacity:
+    """The default capacity for ``theta`` (k(theta_l) pairs per node at level l, see ``_DEFAULT_K``
+    and ``level_thetas``)."""
     f0, f1, n0, n1 = _DEFAULT_K[layout.dim]
-    t = float(theta) ** layout.dim
-    return TreeCapacity.from_factors(layout, f0 / t + f1, n0 / t + n1)
+    t = level_thetas(theta, theta_decay, layout.n_levels) ** layout.dim
+    return TreeCapacity.from_factors(layout, tuple(f0 / t + f1), tuple(n0 / t + n1))
+
+
+def level_thetas(theta: float, theta_decay: float, n_levels: int) -> np.ndarray:
+    """Opening angle per level (n_levels + 1,): theta_l = theta 2^(-theta_decay (n_levels - l)),
+    theta at the leaves (module docstring)."""
+    lev = np.arange(n_levels + 1, dtype=float)
+    return float(theta) * 2.0 ** (-float(theta_decay) * (n_levels - lev))
 
 
 class TreeInfo(NamedTuple):
@@ -254,14 +275,17 @@ def _near_sum(cfg: _Config, tree: Tree, near, length):
             # the sums as batched mat-vecs (measured ~2x faster on XLA:CPU than two reductions
             # of g * q * X): sum_j g_ij q_j (x_i - x_j) = x_i (g q)_i - (g (q x))_i, with x
             # taken relative to the centre of leaf A so that the difference does not cancel
+            # B's sums as row vectors times g, (c, 4, S) = (c, 4, S) @ (c, S, S): the same dot
+            # as g^T @ w without a transposed operand (measured 3x faster on XLA:CPU, where
+            # batched dots of this size run on one thread)
             o = xa.mean(axis=2, keepdims=True)  # (d, c, 1)
             ua, ub = xa - o, xb - o
             wb = jnp.stack([qb] + [qb * ub[k] for k in range(3)], axis=-1)  # (c, S, 4)
-            wa = jnp.stack([qa] + [qa * ua[k] for k in range(3)], axis=-1)
+            wa = jnp.stack([qa] + [qa * ua[k] for k in range(3)], axis=1)  # (c, 4, S)
             sa = jnp.einsum("cij,cjk->cik", g, wb)
-            sb = jnp.einsum("cij,cik->cjk", g, wa)
+            sb = jnp.einsum("cki,cij->ckj", wa, g)
             ea = jnp.stack([ua[k] * sa[..., 0] - sa[..., k + 1] for k in range(3)])
-            eb = jnp.stack([ub[k] * sb[..., 0] - sb[..., k + 1] for k in range(3)])
+            eb = jnp.stack([ub[k] * sb[:, 0] - sb[:, k + 1] for k in range(3)])
             return ea, jnp.where(both[None], eb, 0.0)
         # axisym rings: fields of B's rings at A's points, and of A's rings at B's points
         r, z = xa[0][:, :, None], xa[1][:, :, None]
@@ -479,6 +503,21 @@ def _check_theta(theta) -> float:
     return t
 
 
+def _check_theta_decay(theta_decay) -> float:
+    if isinstance(theta_decay, jax.core.Tracer):
+        raise ValueError("theta_decay: must be a concrete Python float (it sets the static list capacities), got a traced value")
+    try:
+        g = float(theta_decay)
+    except (TypeError, ValueError):
+        raise ValueError(f"theta_decay: expected a float in [0, 1], got {theta_decay!r}") from None
+    if np.ndim(theta_decay) != 0 or not math.isfinite(g) or not (0.0 <= g <= 1.0):
+        raise ValueError(
+            f"theta_decay: expected a finite float in [0, 1] (the opening angle shrinks by 2^-theta_decay "
+            f"per level upwards; 0 = one angle for every level), got {theta_decay!r}"
+        )
+    return g
+
+
 _DEFAULT_ORDER = {3: 4, 2: 4}
 
 
@@ -532,6 +571,7 @@ def plan_capacity(
     leaf_size: Optional[int] = None,
     max_depth: Optional[int] = None,
     margin: float = 1.15,
+    theta_decay: float = 0.0,
 ) -> TreeCapacity:
     """The list capacities the tree needs for ``positions`` (host, outside jit), times ``margin``.
 
@@ -540,6 +580,7 @@ def plan_capacity(
     """
     check_geometry(geometry)
     theta = _check_theta(theta)
+    decay = _check_theta_decay(theta_decay)
     positions = jnp.asarray(positions)
     n = _check_common(positions, jnp.zeros(positions.shape[:1]), geometry, softening, kernel, h, None, "tree", theta)
     dtype = jnp.result_type(positions, float)
@@ -548,18 +589,20 @@ def plan_capacity(
     layout = tree_layout(n, positions.shape[1], leaf_size, max_depth)
     _, support = _far_kind(model, hv is not None)
     hv = None if hv is None else jnp.asarray(hv, dtype)
-    return _plan_capacity(layout, positions.astype(dtype), jnp.asarray(length, dtype), hv, theta, support, margin,
+    thetas = level_thetas(theta, decay, layout.n_levels)
+    return _plan_capacity(layout, positions.astype(dtype), jnp.asarray(length, dtype), hv, thetas, support, margin,
                           geometry == "axisym")
 
 
 def _tree_eval(kind, positions, charges, geometry, softening, kernel, h, theta, mask, leaf_size, max_depth,
-               capacity, return_info, chunk, order):
+               capacity, return_info, chunk, order, theta_decay):
     check_geometry(geometry)
     if geometry not in TREE_GEOMETRIES:
         raise ValueError(
             f"geometry: the tree supports {list(TREE_GEOMETRIES)}, got {geometry!r}; use method='direct'"
         )
     theta = _check_theta(theta)
+    decay = _check_theta_decay(theta_decay)
     n = _check_common(positions, charges, geometry, softening, kernel, h, mask, "tree", theta)
     positions = jnp.asarray(positions)
     dtype = jnp.result_type(positions, charges, float)
@@ -581,14 +624,15 @@ def _tree_eval(kind, positions, charges, geometry, softening, kernel, h, theta, 
                 f"positions: all {n} particles are at one point {xv[0].tolist()}; no pair can be "
                 "separated by the tree (use method='direct')"
             )
-    key = (layout, theta, far, support)
+    thetas = level_thetas(theta, decay, layout.n_levels)
+    key = (layout, theta, decay, far, support)
     if capacity is None:
         capacity = _CAPACITY_CACHE.get(key)
         if capacity is None:
             if traced:
-                capacity = default_capacity(layout, theta)
+                capacity = default_capacity(layout, theta, decay)
             else:
-                capacity = _plan_capacity(layout, positions, length, hv, theta, support, axisym=geometry == "axisym")
+                capacity = _plan_capacity(layout, positions, length, hv, thetas, support, axisym=geometry == "axisym")
     elif not isinstance(capacity, TreeCapacity):
         raise ValueError(f"capacity: expected a TreeCapacity or None, got {capacity!r}")
     elif len(capacity.far) != layout.n_levels + 1:
@@ -601,7 +645,7 @@ def _tree_eval(kind, positions, charges, geometry, softening, kernel, h, theta, 
 
     def run(cap):
         cfg = _Config(layout, model, far, support, cap, kind, order, chunk_pairs, m2l_chunk)
-        out, (ovf, cf, cn) = _tree_core(positions, charges, length, hv, theta, cfg=cfg)
+        out, (ovf, cf, cn) = _tree_core(positions, charges, length, hv, jnp.asarray(thetas, dtype), cfg=cfg)
         return out, TreeInfo(ovf, cf, cn, cap)
 
     out, info = run(capacity)
@@ -611,7 +655,7 @@ def _tree_eval(kind, positions, charges, geometry, softening, kernel, h, theta, 
             tries += 1
             if tries > 8:  # pragma: no cover - exact capacities can never overflow
                 raise RuntimeError("tree: list capacities kept overflowing")
-            capacity = _plan_capacity(layout, positions, length, hv, theta, support, axisym=geometry == "axisym") if tries == 1 else TreeCapacity.from_info(info)
+            capacity = _plan_capacity(layout, positions, length, hv, thetas, support, axisym=geometry == "axisym") if tries == 1 else TreeCapacity.from_info(info)
             out, info = run(capacity)
         _CAPACITY_CACHE[key] = capacity
     return (out, info) if return_info else out
@@ -633,6 +677,7 @@ def tree_electric_field(
     return_info: bool = False,
     chunk: Optional[int] = None,
     order: Optional[int] = None,
+    theta_decay: float = 0.0,
 ):
     """Electric field (N, d) [V/m] at each particle from all the others, by the tree.
 
@@ -642,11 +687,13 @@ def tree_electric_field(
     ``max_depth`` (cap on the levels; ValueError if it cannot hold the particles),
     ``capacity`` (static list sizes; default from theta, grown automatically when called with
     concrete arrays), ``return_info`` (also return a ``TreeInfo``: overflow flag and the pair
-    counts each level needed), ``chunk`` (near leaf pairs per scan step). Under jit an overflow
-    returns NaN (see the module docstring).
+    counts each level needed), ``chunk`` (near leaf pairs per scan step), ``order`` (expansion
+    order, default 4), ``theta_decay`` (>= 0: nodes holding more particles are opened at smaller
+    angles, theta_l = theta (n_l / n_leaf)^-theta_decay; default 0, see the module docstring).
+    Under jit an overflow returns NaN (see the module docstring).
     """
     return _tree_eval("field", positions, charges, geometry, softening, kernel, h, theta, mask, leaf_size,
-                      max_depth, capacity, return_info, chunk, order)
+                      max_depth, capacity, return_info, chunk, order, theta_decay)
 
 
 def tree_electric_potential(
@@ -665,12 +712,13 @@ def tree_electric_potential(
     return_info: bool = False,
     chunk: Optional[int] = None,
     order: Optional[int] = None,
+    theta_decay: float = 0.0,
 ):
     """Potential (N,) [V] at each particle from all the others, by the tree (see
     ``tree_electric_field``; conventions as ``jaxspark.field.electric_potential``: the own term
     is left out in 3d, the finite own-ring potential included in axisym with softening)."""
     return _tree_eval("potential", positions, charges, geometry, softening, kernel, h, theta, mask, leaf_size,
-                      max_depth, capacity, return_info, chunk, order)
+                      max_depth, capacity, return_info, chunk, order, theta_decay)
 
 
 # ------------------------------------------------------------------------------------------------
