@@ -21,9 +21,10 @@ The same softened, kernel-smoothed field as the direct sum (``jaxspark.field.dir
    n^(1/3) / theta), so every level adds a similar error and deep trees lose accuracy level by
    level; a size-dependent angle (after W. Dehnen, J. Comput. Phys. 179, 27 (2002), whose
    theta depends on the node mass) evens this out. Measured (3d, uniform, cubic kernel, 2 CPU
-   cores, scripts/bench_tree.py): at N = 1e5, g = 0.1 and theta 0.76 give median error 9.8e-4
-   in 1.03 s against 1.0e-3 in 1.07 s at g = 0, theta 0.7 (3-10 % over repeated runs); at
-   N = 1e4 it is 5-25 % slower at equal error (few levels to even out), so the default is g = 0.
+   cores, docs/benchmarks/tree.json): at N = 1e5, g = 0.1 and theta 0.76 give median error
+   9.8e-4 in 1.03 s against 1.0e-3 in 1.07 s at g = 0, theta 0.7; at N = 1e4 it is slower at
+   equal error (theta 0.7: 1.1e-3 in 0.093 s against 8.9e-4 in 0.091 s at g = 0, theta 0.65:
+   few levels to even out), so the default is g = 0.
 4. **Far field**: multipole -> local (Taylor) expansion at the target node, total order p (default 4)
    (``multipole.m2l_radial`` for 3-D radial Green's functions; ``ring_multipole.ring_m2l`` for
    rings, derivatives of the elliptic-integral kernel by autodiff), shifted down the tree (L2L)
@@ -488,34 +489,29 @@ def _is_traced(*xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs if x is not None)
 
 
-def _check_theta(theta) -> float:
-    if isinstance(theta, jax.core.Tracer):
-        raise ValueError("theta: must be a concrete Python float (it sets the static list capacities), got a traced value")
+def _static_float(name: str, value, interval: str, ok, detail: str) -> float:
+    """``value`` as a concrete Python float for which ``ok(v)`` holds (it sets static list
+    capacities, so a traced value is refused); ValueError naming ``name`` otherwise."""
+    if isinstance(value, jax.core.Tracer):
+        raise ValueError(f"{name}: must be a concrete Python float (it sets the static list capacities), got a traced value")
     try:
-        t = float(theta)
+        v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"theta: expected a float in (0, 1], got {theta!r}") from None
-    if np.ndim(theta) != 0 or not math.isfinite(t) or not (0.0 < t <= 1.0):
-        raise ValueError(
-            f"theta: expected a finite opening angle in (0, 1] (r_A + r_B < theta * distance; "
-            f"theta > 1 lets the expansions diverge), got {theta!r}"
-        )
-    return t
+        raise ValueError(f"{name}: expected a float in {interval}, got {value!r}") from None
+    if np.ndim(value) != 0 or not math.isfinite(v) or not ok(v):
+        raise ValueError(f"{name}: expected a finite {detail}, got {value!r}")
+    return v
+
+
+def _check_theta(theta) -> float:
+    return _static_float("theta", theta, "(0, 1]", lambda t: 0.0 < t <= 1.0,
+                         "opening angle in (0, 1] (r_A + r_B < theta * distance; theta > 1 lets the expansions diverge)")
 
 
 def _check_theta_decay(theta_decay) -> float:
-    if isinstance(theta_decay, jax.core.Tracer):
-        raise ValueError("theta_decay: must be a concrete Python float (it sets the static list capacities), got a traced value")
-    try:
-        g = float(theta_decay)
-    except (TypeError, ValueError):
-        raise ValueError(f"theta_decay: expected a float in [0, 1], got {theta_decay!r}") from None
-    if np.ndim(theta_decay) != 0 or not math.isfinite(g) or not (0.0 <= g <= 1.0):
-        raise ValueError(
-            f"theta_decay: expected a finite float in [0, 1] (the opening angle shrinks by 2^-theta_decay "
-            f"per level upwards; 0 = one angle for every level), got {theta_decay!r}"
-        )
-    return g
+    return _static_float("theta_decay", theta_decay, "[0, 1]", lambda g: 0.0 <= g <= 1.0,
+                         "float in [0, 1] (the opening angle shrinks by 2^-theta_decay per level upwards; "
+                         "0 = one angle for every level)")
 
 
 _DEFAULT_ORDER = {3: 4, 2: 4}
