@@ -8,40 +8,16 @@ the devices JAX sees.
     res.observables["power"]        # (M, T) every member
     res.mean["power"], res.std["power"]                 # (T,) across members
 
-How. Every member's initial state is built on the host (``scene.initial(scene, key)``: the
-scene builders are host code), stacked into one batched State, then one fixed-length
-:func:`jaxspark.run.rollout` is ``jax.vmap``-ed over (state, params, neighbour list) and
-``jax.jit``-ed with ``NamedSharding(Mesh(devices, ("ens",), axis_types=(AxisType.Auto,)),
-P("ens"))`` on the member axis: XLA splits the members over the devices (jax 0.10's default
-Explicit-axis mesh raises on this code; ``shard_map`` around diffrax's implicit solvers
-fails, see ../shared/reference). The member count is padded to a multiple of the device count
-(copies of the last member, dropped afterwards). Results are the same numbers as an
-unsharded run (tests/test_ensemble.py checks 4 fake CPU devices).
+Every member's initial state is built on the host and stacked; one fixed-length rollout is
+``jax.vmap``-ed over (state, params, neighbour list) and jitted with a ``NamedSharding`` on the
+member axis (members padded to a multiple of the device count). Results equal an unsharded run.
+All members take the same number of steps: with a fixed ``dt`` or ``n_steps`` one compiled call;
+with adaptive steps compiled chunks of ``chunk_steps`` until every member reaches t_end (a member
+at t_end takes dt = 0 steps); ``reached_t_end`` flags members that did not. Neighbour lists are
+sized to cover every member and checked for overflow (the run is repeated larger, never
+truncated). Multi-host: ``jax.distributed.initialize()`` first.
 
-Step count. All members take the same number of steps (one vmapped scan). With ``dt`` (a
-fixed step) or ``n_steps`` that is one compiled call of ceil(t_end / dt) (or n_steps) steps.
-With adaptive steps (each member its own dt from its own limiters) the ensemble runs in
-compiled chunks of ``chunk_steps`` (default scene.chunk_steps) steps with a host check after
-each: it stops once every member has reached t_end (or after ``max_steps``, or when no member
-advanced in a chunk), so the waste is at most one chunk of idle steps for the members that
-finished first (a member at t_end stops advancing: its later steps have dt = 0 and repeat its
-last observables). ``reached_t_end`` flags members that did not get there. (Before: an extra
-sequential adaptive run of member 0 counted the steps and 1.5x that many were taken.)
-
-Cost. Each member-step costs what one sequential step costs in arithmetic: vmap removes only
-the per-step overhead (dispatch, loop, small ops). For the n = 46 leader tip the O(n^2) ring
-field is ~85 % of a step on a CPU (scripts/bench_ensemble.py ``profile``), so there the
-ensemble's gain over sequential compiled runs is bounded by the cores it spreads over, not by
-vmap; the large gains are on accelerators, where one small member leaves the device idle.
-
-Neighbour lists: one list sized (box and capacity) to cover every member's initial
-positions is allocated on the host, broadcast to all members (each rebuilds it for its own
-particles at its first step), and checked for overflow afterwards; on overflow the run is
-repeated with a larger capacity (never a silently truncated sum).
-
-Multi-host: call ``jax.distributed.initialize()`` (auto-detected under Slurm / Open MPI) in
-every process before using jaxspark; ``jax.devices()`` then lists the devices of all hosts
-and the same ``ensemble`` call shards members across them.
+Details and cost: docs/internals/ensemble.md.
 """
 
 from __future__ import annotations

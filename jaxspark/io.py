@@ -1,35 +1,16 @@
 """H5MD 1.1 trajectories and atomic checkpoints.
 
-File layout written by :class:`H5MDWriter` (H5MD 1.1, https://www.nongnu.org/h5md/h5md.html)::
+:class:`H5MDWriter` writes H5MD 1.1 (https://www.nongnu.org/h5md/h5md.html): ``/particles/<group>``
+(fixed N, masked) with time series position [m], velocity [m s-1], charge [C], species, counts,
+temperature [K], gas_temperature [K], vib_energy [J], h [m], alive, and optional driver data;
+``/observables/<name>``; ``/parameters`` (the resolved scene TOML, species, run info); the PRNG
+key per frame under ``/jaxspark``. Every value dataset with a dimension carries its SI ``unit``.
+Each frame writes the values, then the shared step/time, then flushes: a reader (even after the
+writer is killed with SIGKILL) sees every flushed frame, and :func:`read_h5md` counts only
+complete frames. Checkpoints (:func:`save_checkpoint`) are small HDF5 files written atomically
+(temporary file, fsync, ``os.replace``, fsync of the directory).
 
-    /h5md                       attrs version = [1, 1]
-        author                  attrs name (, email)
-        creator                 attrs name = "jaxspark", version
-    /particles/<group>          one group (default "all"); every particle, fixed N, masked
-        box                     attrs dimension = d, boundary = ["none"] * d (, edges (d,) m)
-        position/{step,time,value}        value (F, N, d)  m          chunks (1, N, d)
-        velocity/{step,time,value}        value (F, N, d)  m s-1
-        charge/{step,time,value}          value (F, N)     C (C m-1 in 2d)   [if charge numbers]
-        species, counts, temperature [K], gas_temperature [K], vib_energy [J], h [m],
-        alive (uint8 0/1)                 value (F, N)     chunks (1, N)
-        id                                (N,) int64, time independent
-        <extra>/{step,time,value}         optional per-particle data of the driver, e.g.
-                                          field (F, N, d) V m-1 (append(..., extra=...))
-    /observables/<name>/{step,time,value}  value (T, ...) ; one clock per set of observables
-                                           first written together (hard links)
-    /parameters                 scene_toml (the resolved scene TOML text), species_names,
-                                charge_numbers; attrs jaxspark_version, geometry, group
-        run                     attrs written by set_run_info (stop_reason, wall_time_s, ...)
-    /jaxspark/prng_key/{step,time,value}   the State's PRNG key per frame (for read_state)
-
-Inside one particles group every element's ``step`` and ``time`` are hard links to
-``position/step`` and ``position/time``. ``time`` carries ``unit = "s"``; every value dataset
-with a physical dimension carries its SI ``unit``. Each appended frame writes the values first,
-then the shared step/time, then flushes the file: a reader (even after the writer is killed
-with SIGKILL) sees every flushed frame, and :func:`read_h5md` counts only complete frames.
-
-Checkpoints (:func:`save_checkpoint`) are separate small HDF5 files written atomically:
-temporary file in the same directory, fsync, ``os.replace``, fsync of the directory.
+The full file layout: docs/internals/io.md.
 """
 
 from __future__ import annotations

@@ -1,55 +1,24 @@
 """Neighbour lists for every short-range sum: a thin layer over ``jax_md.partition``.
 
-A :class:`NeighborList` is a pytree holding a symmetric *sparse* pair list
+A :class:`NeighborList` is a pytree holding a symmetric sparse pair list ``idx`` (2, capacity)
+int32 (row 0 = the particle k a pair term belongs to, row 1 = its neighbour j; padding = N), both
+orders present, no self pairs, and every pair with |x_k - x_j| < ``cutoff`` [m] guaranteed present.
 
-    idx (2, capacity) int32:  row 0 = the particle k a pair term belongs to,
-                              row 1 = its neighbour j;   padded entries are N (the particle count)
-
-with both orders (k, j) and (j, k) present, no self pairs, and every pair with
-|x_k - x_j| < ``cutoff`` guaranteed present (the list also holds some pairs up to cutoff + skin).
-The SPH operators (:mod:`jaxspark.sph`) scatter pair terms onto row 0, exactly as jax-md's
-``smap`` does with ``Sparse`` lists, and accept either ``nbrs`` or ``nbrs.idx``.
-
-Life cycle (same split as jax-md: shapes are chosen on the host, updates are jit-able)::
+Life cycle (shapes are chosen on the host, updates are jit-able)::
 
     nbrs = neighbors.allocate(positions, cutoff, geometry="axisym", skin=0.2 * cutoff)   # host
     nbrs = neighbors.update(positions, nbrs)                                             # in jit
     if neighbors.overflowed(nbrs):                                                       # host
         nbrs = neighbors.reallocate(start_positions, nbrs, cover=(end_positions,))
-        ... recompute the chunk ...
 
-- **Never a silently truncated sum.** ``update`` sets a sticky flag when the pair capacity or
-  the cell-list capacity overflows, or when a particle is outside the cell-list box (jax-md
-  hashes cells with a modulo, so a particle outside [0, L)^d silently loses neighbours), or a
-  position is not finite. A driver checks ``overflowed(nbrs)`` after a jit-compiled chunk and
-  recomputes it with a reallocated list; :func:`run_checked` does exactly that.
-- **Skin.** Pairs are searched within cutoff + skin; ``update`` rebuilds only when some particle
-  moved more than skin / 2 since the last rebuild (otherwise it costs one displacement check).
-- **Geometric ladders.** Pair capacity, cell capacity and box side lengths are rounded up a
-  ladder with ratio 2^(1/4), so a reallocation usually lands on shapes that are already compiled.
-- **Box.** Positions are shifted into a box [origin, origin + L) with a margin around the
-  particles; ``origin`` is data (changing it never recompiles), ``L`` is static.
-- **Geometries.** "3d": (x, y, z); "2d": (x, y); "axisym": the (r, z) plane, r >= 0. In
-  axisym a pair is listed when the two rings' closest approach (their (r, z) distance) is within
-  the cutoff; no ghost rings across the axis are needed because :mod:`jaxspark.sph` uses the
-  azimuthally averaged 3-D kernel, which already sees a ring's full circumference.
-- **Per-particle h.** The cutoff is one radius: use ``cutoff = support * max(h)`` (``sph``
-  operators use the symmetric h_kj = (h_k + h_j) / 2 <= max h, density the gather h_k).
-  :func:`jaxspark.sph.adapt_smoothing_length` clamps h at cutoff / support when given the
-  NeighborList object. Very uneven h makes the cell list wasteful (its cells are sized by the
-  largest h); the "kdtree" backend does not have that cost.
-- **Dead particles.** With ``mask`` (alive), pairs touching a dead particle are removed at each
-  rebuild, and dead particles are held at their position of the last rebuild (so a particle
-  that left the domain never trips the box check). At (re)allocation they are clipped into the box.
-- **Backends.** "jax_md" (cell list; the default on accelerators) and "kdtree" (scipy cKDTree
-  on the host through ``jax.pure_callback`` on stop-gradient positions; indices carry no
-  gradient, so ``jax.grad`` through the SPH sums still works; vmap runs it sequentially).
-  ``backend="auto"`` (the default) picks kdtree when JAX's default device is a CPU, where it
-  rebuilds ~10x faster and compiles in a fraction of the time (docs/benchmarks/neighbors.json),
-  and jax_md otherwise.
+Never a silently truncated sum: ``update`` sets a sticky flag on pair- or cell-capacity overflow,
+a particle outside the cell-list box, or a non-finite position; drivers check it after each
+compiled chunk and recompute (``run_checked``). Capacities and box sizes climb a 2^(1/4) ladder so
+reallocations reuse compiled shapes. Backends: "jax_md" (cell list) and "kdtree" (scipy cKDTree
+through ``jax.pure_callback``; the default on CPU, ``backend="auto"``). The list is integer data:
+differentiate through the sums that use it.
 
-Gradients: the list is integer data; differentiate through the SPH sums that use it. A list
-built on positions that are then perturbed infinitesimally stays valid (the skin covers it).
+Details (skin, boxes, dead particles, axisym, per-particle h): docs/internals/neighbors.md.
 """
 
 from __future__ import annotations

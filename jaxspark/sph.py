@@ -1,65 +1,23 @@
 """SPH operators on a neighbour list: density, volume, smoothing length, interpolation,
 gradient, Laplacian and conservative diffusion. SI units; pure, jit / vmap / grad-able.
 
-Conventions (all operators)
----------------------------
-- ``pairs``: a :class:`jaxspark.neighbors.NeighborList` or its ``idx`` array (2, C) int:
-  a *symmetric* list (both (k, j) and (j, k)), no self pairs, padding = N. Pair terms are
-  scattered onto row 0 (k). Every pair with |x_k - x_j| < support * h used must be listed;
-  passing the NeighborList object lets eager calls check that (ValueError) and lets
-  :func:`adapt_smoothing_length` clamp h at cutoff / support.
-- ``h``: scalar or (N,) m. ``density`` gathers with h_k (N_k = sum_j W(r_kj, h_k)); every other
-  operator uses the symmetric h_kj = (h_k + h_j) / 2, so pair terms are symmetric and the
-  diffusion operator conserves the total exactly.
-- ``mask`` (N,) bool (alive): masked-out particles contribute nothing, neither to others nor
-  to themselves (no self term); results are still evaluated at every particle (as sums over
-  the masked-in ones). ``diffusion_rate`` is 0 at masked-out particles.
-- ``volumes`` (N,): V_j = 1 / N_j (m^3 in "3d" and "axisym", m^2 in "2d"); 0 = contributes nothing.
-- Kernel: ``kernel`` name or :class:`jaxspark.kernels.Kernel`; dimension d = 3 ("3d"), 2 ("2d").
-
-Axisymmetry ("axisym": positions (r, z), each particle a ring)
---------------------------------------------------------------
-A ring is treated as what it is, a 3-D object: the 3-D kernel averaged over the source ring's
-circumference (each ring carries a uniform line density, total weight 1),
-
-    Wbar(k, j) = (1/pi) int_0^pi W_3(rho(phi), h) dphi,
-    rho^2 = (r_k - r_j)^2 + (z_k - z_j)^2 + 4 r_k r_j sin^2(phi/2)          [m^-3]
-
-so N_k = sum_j Wbar(k, j) (self ring included) is the ordinary 3-D SPH density of the rings
-(rings per m^3), with no axis correction and no ghost rings: near the axis the kernel simply
-sees the small rings whole; far from it Wbar -> (line-integrated W_3) / (2 pi r), the familiar
-2-D estimator divided by the ring length. Wbar is symmetric in k <-> j. The integral is done
-by Gauss-Legendre on [0, phi_max] (phi_max: where rho reaches the support), split into panels
-at the kernel's breakpoints (cubic: q = 1; quintic: q = 1, 2), ``n_phi`` nodes per panel:
-with n_phi = 6 the largest error measured over random pairs is 2.4e-6 of the kernel scale
-(cubic), 7e-6 (Wendland C2), 6e-7 (quintic). The derivatives come from the same nodes:
-F0 = <W_3'(rho)/rho>, F1 = <W_3'(rho)/rho cos phi> give grad_k Wbar = (r_k F0 - r_j F1, dz F0)
-and the Brookshaw pair factor F0. Interpolation, gradient, Laplacian and diffusion are the 3-D
-operators applied to these ring-averaged kernels, V_j being the 3-D ring volume 1/N_j.
-The smoothing length in axisym is set from the (r, z)-plane ring density
-sigma_k = sum_j W_2(|x_kj|, h_k) (rings per m^2): h = eta sigma^(-1/2) holds a fixed number of
-rings per kernel, which is the 2-D rule far from the axis and becomes the 3-D rule
-h ~ (eta^2 / N)^(1/3) near it (sigma ~ 2 pi N h there).
-
-Operators
----------
 - density:      N_k = sum_j W(r_kj, h_k) (self term included)                      [m^-d]
 - volume:       V_k = 1 / N_k
-- adapt_smoothing_length: h_k = eta (1 / N_k(h_k))^(1/d) by n_iter safeguarded Newton steps on
-                log h (axisym: the plane density, d = 2)
-- interpolate:  A_k = sum_j V_j A_j W_kj (self term included); normalize=True divides by
-                sum_j V_j W_kj (Shepard: exact for constants, also at free boundaries)
-- gradient:     grad A_k = M_k^-1 sum_j V_j (A_j - A_k) grad_k W_kj,
-                M_k = sum_j V_j grad_k W_kj (x) (x_j - x_k)  (exact for linear fields; M is
-                replaced by I where det M < 1e-3, e.g. isolated particles); correct=False: M = I
+- adapt_smoothing_length: h_k = eta (1 / N_k(h_k))^(1/d) (axisym: the (r, z)-plane density, d = 2)
+- interpolate:  A_k = sum_j V_j A_j W_kj (``normalize=True``: divided by sum_j V_j W_kj)
+- gradient:     grad A_k = M_k^-1 sum_j V_j (A_j - A_k) grad_k W_kj (exact for linear fields)
 - laplacian:    lap A_k = 2 sum_j V_j (A_k - A_j) F_kj,  F_kj = W'(r_kj)/r_kj  (Brookshaw 1985)
-- diffusion_rate: dm_k/dt = V_k div(D grad c)_k for counts m = c V:
-                dm_k/dt = sum_j 2 D_kj F_kj (m_k V_j - m_j V_k)                   [1/s]
-                D_kj arithmetic (D_k + D_j)/2 or harmonic 2 D_k D_j/(D_k + D_j) (Cleary &
-                Monaghan 1999); each pair's two terms are exact negatives, so sum_k dm_k/dt = 0
-                to round-off.
+- diffusion_rate: dm_k/dt = sum_j 2 D_kj F_kj (m_k V_j - m_j V_k) [1/s]; sum_k dm_k/dt = 0 exactly
 
-Reverse mode is NaN-free at r = 0 (double-where on every sqrt and 1/r).
+Contract: ``pairs`` is a symmetric neighbour list (``jaxspark.neighbors.NeighborList`` or its
+``idx`` (2, C), padding = N, no self pairs) holding every pair within support * h; ``h`` scalar or
+(N,) m (density gathers with h_k, the other operators use h_kj = (h_k + h_j) / 2); ``mask`` (N,)
+bool removes particles from every sum; ``volumes`` (N,) in m^3 ("3d", "axisym") or m^2 ("2d").
+In "axisym" each particle is a ring and W is the 3-D kernel averaged over the source ring
+(Gauss–Legendre in phi, ``ring_kernel``), so N_k is the 3-D density of rings. Reverse mode is
+NaN-free at r = 0.
+
+Conventions, the ring average's accuracy and derivations: docs/internals/sph.md.
 """
 
 from __future__ import annotations

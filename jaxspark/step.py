@@ -1,41 +1,22 @@
 """The composed particle step (the paper's Fig. 2: field -> smoothing -> chemistry -> move) and
 time-step control.
 
-``stepper = make_step(scene)`` returns a :class:`Stepper` (cached per scene):
+``stepper = make_step(scene)`` (cached per scene) gives ``stepper.neighbors(state)`` (host: the
+neighbour list the scene needs, or None) and ``stepper.step(state, params, nbrs, t_stop=inf) ->
+(state, nbrs, StepInfo)``, one pure jit-compiled step (``stepper.step_fn``: the same, un-jitted).
 
-- ``stepper.neighbors(state)``: host function, allocates the neighbour list the scene needs
-  (``None`` when no term needs one; overflow-checked);
-- ``stepper.step(state, params, nbrs, t_stop=inf) -> (state, nbrs, StepInfo)``: one pure,
-  jit-compiled step (``stepper.step_fn`` is the same function un-jitted, for scan bodies).
+With chemistry the step is Strang-split T(dt/2) C(dt) T(dt/2), else T(dt). T moves drift species
+x += sign(q) mu(|E|) E tau, integrates momentum species M dv/dt = Q E - M nu v exactly for fixed E,
+diffuses counts through the conservative SPH Laplacian, updates temperatures (eq. 3) if
+``scene.energy``, reflects r < 0 in axisym and masks particles that leave the box (outflow
+tallied). C integrates each particle's chemistry at its own density and the SPH-interpolated
+densities of the other species ("conservative" coupling: charge conserved to round-off).
 
-One step with chemistry is Strang-split, T(dt/2) C(dt) T(dt/2); without chemistry it is T(dt).
-T is one transport stage with the environment (SPH volumes, species densities, field) held
-fixed: "euler" uses the environment at the stage start, "midpoint" re-evaluates it after a
-half move (RK2; twice the field evaluations). Each T stage:
+dt = min over alive particles of the safety-scaled limits: CFL h/|v|, acceleration sqrt(h/|a|),
+dielectric 1/max(sigma/eps0, omega_p^2/nu), diffusion h^2/D, chemistry 1/max|S/n|, dt_max and
+the time left to t_stop; the binding one is StepInfo.limiter (index into scene.LIMITERS).
 
-- drift species: x += v tau, v = sign(z c) mu(|E|) E [/(1 + tau sigma_k/eps0) if semi-implicit];
-- momentum species: exact solution of M dv/dt = Q E - M nu v (+ pressure) for fixed E
-  (:func:`jaxspark.transport.exact_drag_update`; stable for any nu tau);
-- counts diffuse through the conservative SPH Laplacian (explicit, per species);
-- energy (if ``scene.energy``): Joule heating H (drift: Q v.E; momentum: the drag dissipation),
-  split (1 - g) into the species temperature and g into the vibrational reservoir, exchange
-  nu' k (T - T_gas) with the gas, all exactly for fixed H (:func:`energy_update`); without the
-  energy equation all Joule heat goes to the gas at once (local-field approximation);
-- boundaries: axisym r < 0 reflected; a particle leaving the domain box is masked (alive =
-  False) and its charge, counts and energy tallied as outflow.
-C: per-particle chemistry (jaxspark.chemistry.integrate) at the particle's own density
-(counts/V) and the other species' SPH-interpolated densities. "local" coupling: counts change by
-Delta n V of the own species (eq. 5 as written); "conservative" (default): each reaction's
-amount xi V is counted once at its host species' particles and the other species' changes are
-scattered with normalised kernel weights, so charge is conserved to round-off
-(jaxspark.scene.Solver.chemistry_coupling). A scene without reactions compiles no chemistry.
-
-The time step is dt = min over alive particles of the limits (each with its scene safety
-factor): CFL h/|v|, acceleration sqrt(h/|a|), dielectric 1/max(sigma/eps0, omega_p^2/nu),
-diffusion h^2/D, chemistry 1/max|S/n|, dt_max, and the remaining time to t_stop; the index of the
-binding one (jaxspark.scene.LIMITERS) is recorded in StepInfo.limiter. The acceleration limit
-uses the net acceleration a = QE/M + a_pressure - nu v and max(sqrt(h/|a|), h nu/|a|): with drag
-an unresolved acceleration displaces a particle by ~|a| dt / nu, not |a| dt^2 / 2.
+Details: docs/internals/step.md.
 """
 
 from __future__ import annotations

@@ -1,54 +1,23 @@
 """Chemistry over one transport step, per particle: dn/dt = S(n; E, N, T) held at fixed E, N, T.
 
-``integrate(mechanism, densities (P, S), E_abs (P,), N_gas (P,), T_gas (P,), dt, params)``
-solves P small independent systems (per particle: vmap for the diffrax paths, elementwise
-over the particle axis for the fixed-substep paths; never one big implicit system) and
-returns the densities after dt (SI in, SI out; internal units 1e18 m^-3 and 1 ns, see
-``jaxspark.chemistry.mechanism``). Methods:
+``integrate(mechanism, densities (P, S) m^-3, E_abs (P,) V/m, N_gas (P,) m^-3, T_gas (P,) K, dt s,
+params)`` solves P small independent systems and returns the densities after dt (internal units
+1e18 m^-3 and 1 ns). Methods:
 
-- ``"rosenbrock"`` (fast path, the default): fixed-substep ROS2 of Verwer et al. (1999),
-  gamma = 1 + 1/sqrt(2), run as a Rosenbrock-W method: the matrix W = I - gamma h A uses
-  A = the Jacobian of the *stiff* reactions only (those that consume a reactant: attachment,
-  recombination, detachment), per particle (``Mechanism.scaled_rate_jacobian``, checked
-  against jacfwd in the tests), while pure production / growth
-  reactions (ionisation, vibrational excitation) are treated explicitly inside the same two
-  stages. ROS2 is second order for any A (a W-method), L-stable on the stiff part, and with
-  A free of the growth eigenvalue it has no pole at gamma h nu_i = 1 (the full-Jacobian ROS2
-  blows up near nu_i h = 1/gamma = 0.59 -- ``jacobian="full"`` keeps that variant for the
-  stability study). Keep nu_i h <~ 0.3 per substep for accuracy (growth is integrated with
-  the explicit stability polynomial 1 + z + z^2/2). Charge is conserved to round-off because
-  z^T A = 0 for charge-conserving reactions.
-- ``"exponential"`` (fast path, exact for linear chemistry): fixed-substep exponential
-  Rosenbrock–Euler, y <- y + h phi1(h J) f(y) with the full per-particle Jacobian J;
-  second order, exact whatever h for linear mechanisms (ionisation, attachment, detachment:
-  the exponential growth and decay are not approximated), so only the nonlinear terms
-  (recombination) set the substep. phi1 and phi2 come from one exponential of the
-  (S+2)x(S+2) augmented matrix [[hJ, h f, 0], [0, 0, 1], [0, 0, 0]] (Taylor degree 12 after
-  scaling by 2^-s, ||.||_1 <= 1/2, then s <= 16 squarings in a fixed masked loop, so
-  reverse mode works; a substep with ||h J||_1 > 2^15 returns NaN instead of a wrong number;
-  the h f column is divided by max|y|
-  so that it never sets s). Charge is conserved to round-off (z^T J = 0). Being a
-  linearisation, one substep over-predicts growth that recombination would cap when the
-  density rises by orders of magnitude inside it: keep substeps where nu_i h <~ 3.
-- ``"kvaerno5"`` (accurate path): diffrax Kvaerno5 (ESDIRK 5(4)) with a PID controller.
-- ``"kencarp"``: diffrax KenCarp5 IMEX, explicit = growth reactions, implicit = the stiff
-  ones; optimistix Newton as the root finder (diffrax 0.7.2's default VeryChord stalls here).
-- ``"euler"``: explicit Euler with fixed substeps, kept for the stability study (it goes
-  negative / diverges once rate * substep > 2).
+- ``"rosenbrock"`` (default): fixed-substep ROS2 (Verwer et al. 1999) as a W-method with the
+  Jacobian of the stiff (consuming) reactions only; second order, L-stable on the stiff part.
+- ``"exponential"``: exponential Rosenbrock–Euler, y <- y + h phi1(h J) f(y); exact for linear
+  mechanisms, second order otherwise.
+- ``"kvaerno5"`` / ``"kencarp"``: diffrax ESDIRK 5(4) / KenCarp5 IMEX with a PID controller.
+- ``"euler"``: explicit, fixed substeps (kept for the stability study).
 
-Non-negativity: the fixed-substep paths clip unsigned species at 0 after each substep
-(``clip=True``; a clip only fires when a substep is too long and would break exact charge
-conservation, so the tests check it does not fire in the documented range). Euler never clips.
+Contract: charge is conserved to round-off on the fixed-substep paths (z^T A = 0), to the solver
+tolerance on the diffrax ones; ``clip=True`` clips unsigned species at 0 after a substep (it does
+not fire in the documented substep range); ``return_amounts=True`` also returns the per-reaction
+amounts xi (P, R) m^-3 with n(dt) - n(0) = xi @ stoichiometry.T. Diffrax tolerances are in
+internal units (atol 1e-12 = 1e6 m^-3; keep atol >~ 1e-16 x the largest internal density).
 
-``return_amounts=True`` also returns the per-reaction amounts xi_j = integral of r_j dt over the
-step (m^-3, shape (P, R)), from which charge and energy ledgers are built:
-n(dt) - n(0) = xi @ stoichiometry.T (to round-off on the fixed-substep paths, to the solver
-tolerance on the diffrax paths: tested 1e-9 relative).
-
-Tolerances of the diffrax paths are in internal units (1e18 m^-3): atol = 1e-12 is 1e6 m^-3.
-Do not set atol below ~1e-16 x the largest internal density of a particle: the implicit
-stages' Newton iteration then cannot converge on round-off and the step size collapses
-(KenCarp at atol 1e-14 on a 1e23 m^-3 particle: > 4096 steps, measured).
+Substep rules, stability limits and the derivations: docs/internals/chemistry.integrate.md.
 """
 
 from __future__ import annotations

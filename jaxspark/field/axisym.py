@@ -1,49 +1,21 @@
 """Ring charges for the axisymmetric geometry: complete elliptic integrals and ring kernels.
 
-A particle at (a, z0) is a ring of charge Q and radius a about the z axis. At a field point
-(r, z), with dz = z - z0, u = d^2 = (r - a)^2 + dz^2 and v = s^2 = (r + a)^2 + dz^2
-(d and s the nearest and farthest distances to the ring), m = 4 a r / s^2 and 1 - m = d^2 / s^2:
+A particle at (a, z0) is a ring of charge Q [C] and radius a [m]. At (r, z), dz = z - z0,
+d^2 = (r - a)^2 + dz^2, s^2 = (r + a)^2 + dz^2, m = 4 a r / s^2:
 
     phi = Q / (4 pi eps0) (2 / pi) K(m) / s                                            [V]
     E_z = Q / (4 pi eps0) (2 / pi) dz E(m) / (d^2 s)                                   [V/m]
     E_r = Q / (4 pi eps0) (1 / (pi r s)) [K(m) - (a^2 - r^2 + dz^2) E(m) / d^2]       [V/m]
 
-K, E: complete elliptic integrals of the first and second kind, parameter m (scipy's
-``ellipk``/``ellipe`` convention). Here they come from an arithmetic-geometric-mean loop with a
-fixed number of iterations (pure jnp, differentiable), fed k' = d/s from the geometry so that
-float32 keeps its accuracy next to the ring.
+K, E (scipy's parameter convention) come from a fixed-length arithmetic-geometric-mean loop fed
+k' = d/s (pure jnp, differentiable, float32-accurate next to the ring). Softened rings lift the
+geometry, d^2 -> d^2 + eps2, s^2 -> s^2 + eps2: ``"plummer"`` (and alpha in axisym) eps2 = L^2,
+exactly the ring of Plummer points; kernels eps2 = e(d^2) + e(s^2) with e from the 2-D line-charge
+kernel potential, exactly the bare ring where d >= support * h, finite on the particle's own ring,
+E_r = 0 on the axis, and exactly -grad phi. The field has a custom JVP from the closed-form second
+derivatives of phi.
 
-Softening. All regularised rings are the exact ring formula with the geometry "lifted":
-``D2 = d^2 + eps2`` and ``S2 = s^2 + eps2``:
-- ``"plummer"`` (and the paper's alpha, in axisym): eps2 = L^2 constant. For a Plummer-softened
-  point charge this is *exact*: the ring of Plummer points, since |x - y(phi)|^2 + L^2 =
-  d^2 + L^2 + 4 a r sin^2(phi/2). For the alpha form it is the Plummer ring with L = alpha (the
-  3-D alpha form has no closed-form ring; it and Plummer agree beyond a few alpha).
-- kernel (``"cubic"``, ``"wendland_c2"``, ...): eps2 = e(d^2) + e(s^2) with
-  ``e(x^2) = h^2 exp(-2 P2(x/h)) - x^2``, P2 the potential of a *line* charge smeared over the 2-D
-  kernel (jaxspark.kernels.softened_charge(kernel, 2); P2 = -ln q beyond the support, so e = 0
-  there). This construction
-    * is exactly the bare ring wherever d >= support * h (e vanishes identically there), so a
-      bare far field plus a near correction reproduces it exactly;
-    * reproduces next to a large ring (a >> h) the field of the kernel-smeared straight line to
-      leading order in h/a: near the wire phi -> lam/(2 pi eps0) ln(8 a / D), and ln(1/D) is the
-      smeared line potential by construction;
-    * is finite everywhere, including a particle's own ring (d = 0), with finite gradients;
-    * keeps E_r = 0 on the axis (e(d^2) + e(s^2) is symmetric under r -> -r, which swaps d, s);
-    * is a potential: the field below is exactly -grad phi including the derivatives of eps2.
-  It models the ring's cross-section as smeared over the 2-D kernel in the (r, z) plane; it is
-  not the ring of 3-D-kernel-softened points (which has no closed form).
-
-Field from the lifted potential phi = (2/pi) F(S2, D2), F = K(m)/S, m = 1 - D2/S2 (per unit
-Q/(4 pi eps0)): dF/dD2 = -H/(2 D2 S), dF/dS2 = -G/(2 S^3) with G = (K - E)/m, H = K - G
-(both regular at m = 0, computed inside the AGM without dividing by m), then the chain rule
-through u, v and eps2(u, v): E_r = -2 [(r - a) phi_u + (r + a) phi_v], E_z = -2 dz (phi_u + phi_v).
-
-Derivatives of the field (jvp, grad, jacfwd): a custom JVP built from the closed-form second
-derivatives of phi (F_DD, F_DS, F_SS from K, G and dG/dm; e'' and de/dL of the lifts), so a
-reverse pass through a pair sum keeps 5 Jacobian planes and transposes a few multiply-adds per
-pair. It equals JAX's derivative of the formula (``_ring_field_plain``) to ~1e-14
-(tests/test_field_ring_derivative.py).
+Derivations and the limits of the lifted-ring softening: docs/internals/field.axisym.md.
 """
 
 from __future__ import annotations

@@ -37,9 +37,8 @@ METHODS = ("direct", "tree", "auto")
 def default_block(n_sources: int, n_targets: int, itemsize: int = 4) -> int:
     """Row-block size B so that one (B, N) plane stays ~1.2 MB (cache-resident): XLA:CPU
     materialises several such planes per block (coordinate differences, pair factor; ~25 for
-    rings) before its row reductions, so large blocks become memory-bound. At N = 1e4 float32,
-    B = 16-64 ran 1.3-3x faster than B = 256 (scripts/bench_field.py block sweep; noisy shared
-    machine). 8 <= B <= 256."""
+    rings) before its row reductions, so large blocks become memory-bound (the block sweep of
+    scripts/bench_field.py, docs/benchmarks/field_direct.json). 8 <= B <= 256."""
     b = int(3.0e5 * 4 / itemsize) // max(int(n_sources), 1)
     return int(max(1, min(max(b, 8), 256, n_targets)))
 

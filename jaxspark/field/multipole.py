@@ -1,44 +1,20 @@
 """Cartesian multipole and local (Taylor) expansions of order p about geometric cell centres.
 
-Multi-index notation in d = 2 or 3 dimensions: alpha = (alpha_1, .., alpha_d), |alpha| its
-degree, x^alpha = prod x_i^alpha_i, alpha! = prod alpha_i!, C(g, a) = prod binom(g_i, a_i).
+Source cell B (centre c_B, charges q_j at c_B + u_j): moments M_alpha = sum_j q_j (-u_j)^alpha,
+|alpha| <= p - 1. Target cell A (x = c_A + v): phi(v) = sum_beta L_beta v^beta, truncated at
+|alpha| + |beta| <= p. For a translation-invariant G(R), R = c_A - c_B, a_gamma = d^gamma G / gamma!:
 
-Source cell B, centre c_B, charges q_j (any sign) at c_B + u_j; moments (no centre of charge)
-
-    M_alpha = sum_j q_j (-u_j)^alpha,     |alpha| <= p - 1.
-
-Target cell A, centre c_A, x = c_A + v. The potential of B near c_A is the local expansion
-
-    phi(v) = sum_beta L_beta v^beta,     |beta| <= p,
-
-truncated at total order |alpha| + |beta| <= p (a moment of order p would only shift the
-potential, not the field). For a translation-invariant Green's function G(R), R = c_A - c_B,
-with Taylor coefficients a_gamma = d^gamma G(R) / gamma!:
-
-    L_beta = sum_alpha C(alpha + beta, alpha) a_(alpha+beta) M_alpha              (M2L)
-
-and the reverse interaction (A's moments seen from B) uses a_gamma(-R) = (-1)^|gamma| a_gamma(R).
-
-    M2M  M'_alpha = sum_(beta <= alpha) C(alpha, beta) (-delta)^(alpha - beta) M_beta,
-         delta = c_child - c_parent
+    M2L  L_beta = sum_alpha C(alpha + beta, alpha) a_(alpha+beta) M_alpha
+    M2M  M'_alpha = sum_(beta <= alpha) C(alpha, beta) (-delta)^(alpha - beta) M_beta
     L2L  L'_beta = sum_(gamma >= beta) C(gamma, beta) delta^(gamma - beta) L_gamma
-    L2P  E_i(v) = -sum_beta beta_i L_beta v^(beta - e_i),   phi(v) = sum_beta L_beta v^beta
+    L2P  E_i(v) = -sum_beta beta_i L_beta v^(beta - e_i)
 
-For a radial G(r) = g(s), s = r^2 / 2, the Taylor coefficients follow from the derivatives
-g^(n)(s) (expand g(s + R.h + |h|^2/2) in h):
+For radial G(r) = g(r^2/2) the a_gamma follow from g^(n) (``green_derivatives``: Coulomb,
+Plummer, the paper's alpha form). The ring M2L (not translation invariant) is in
+``ring_multipole``. Layout: the multi-index is the leading axis and every operator is unrolled
+over its static table. Error per interaction O(((r_A + r_B) / |R|)^p) relative.
 
-    a_gamma = sum_(nu: 2 nu <= gamma) g^(|gamma| - |nu|)(s) R^(gamma - 2 nu) / (2^|nu| nu! (gamma - 2 nu)!)
-
-``green_derivatives`` gives g^(n) for the Coulomb (1/r), Plummer ((r^2 + e^2)^-1/2) and alpha
-(arctan(alpha/r)/alpha, the paper's softening) Green's functions. The axisymmetric (ring) M2L,
-which is not translation invariant, lives in ``ring_multipole`` and shares the moments, locals,
-M2M, L2L and L2P here.
-
-Layout: structure of arrays - the multi-index is the LEADING axis (coefficients (n, ...),
-positions (d, ...)), and every operator is unrolled over its static multi-index table into
-elementwise jnp expressions on contiguous rows (measured ~12x faster on XLA:CPU than a
-gathered dense matrix contracted with einsum). Field error per interaction:
-O(((r_A + r_B) / |R|)^p) relative (tests/test_tree.py).
+Notation and the radial Taylor coefficients: docs/internals/field.multipole.md.
 """
 
 from __future__ import annotations

@@ -21,9 +21,9 @@ d_t^beta d_s^alpha Phi = (-1)^alpha_z d_r^beta_r d_a^alpha_a d_dz^(beta_z + alph
 The derivatives of F up to order p come from nested forward-mode autodiff (``jax.jacfwd``) of
 ``ring_green``, whose K(m) has a custom JVP with the closed-form dK/dm, dG/dm (the AGM loop
 itself is never differentiated). The error per interaction is O(((r_A + r_B)/|t_A - s_B|)^p)
-(measured in tests/test_tree.py). Cost (measured, shared 2-core CPU): order 3 ~10 s CPU to
-compile, order 4 ~32 s, order 5 > 2 min; nested jacfwd builds the full 3^k derivative tensors
-(121 entries at p = 4 for 35 distinct ones), which is what limits the ring M2L's speed.
+(tests/test_tree.py). Nested jacfwd builds the full 3^k derivative tensors (121 entries at
+p = 4 for 35 distinct ones): that sets the ring M2L's cost and its compile time, which grows
+steeply with p (docs/benchmarks/tree.json).
 """
 
 from __future__ import annotations

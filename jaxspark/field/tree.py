@@ -1,59 +1,23 @@
-"""Tree (fast multipole / Barnes-Hut family) electric field: ``method="tree"``.
+"""Tree (fast multipole / Barnes–Hut family) electric field: ``method="tree"``.
 
-The same softened, kernel-smoothed field as the direct sum (``jaxspark.field.direct``),
-``E_i = C sum_j Q_j pair_field(x_i, x_j)``, in O(N log N) work:
+The same softened, kernel-smoothed field as the direct sum, E_i = C sum_j Q_j pair_field(x_i, x_j)
+[V/m], in O(N log N) work: a Hilbert-ordered balanced binary tree (``spatial_tree``), Cartesian
+moments of order p - 1 per node (``multipole``; ring coordinates in axisym), a level-by-level
+dual-tree walk with opening angle ``theta`` (``traversal``; a far pair must also be separated by
+more than the kernel support, so the far field is exactly the bare Coulomb or ring field), M2L
+into local expansions of total order p (``multipole.m2l_radial``, ``ring_multipole.ring_m2l``),
+L2L/L2P down the tree, and exact near sums over leaf pairs with the direct sum's pair kernels.
+``theta_decay`` = g opens level-l nodes at theta (n_l / n_leaf)^-g (Dehnen 2002).
 
-1. **Tree** (``spatial_tree``): Hilbert-curve sort inside jit, a balanced binary tree over the sorted
-   particles (fixed depth and node arrays for a given N), node bounding boxes; expansion centre
-   = the geometric box centre (charges of both signs: a centre of charge is undefined).
-2. **Moments** (``multipole``): charge, dipole and second moment of every node (leaves from the
-   particles, then exact M2M shifts upwards). In axisym the moments are taken in the ring
-   coordinates (a, z0).
-3. **Interaction lists** (``traversal``): a dual-tree walk, level by level, with opening angle
-   ``theta``: node pairs with ``r_A + r_B < theta |c_A - c_B|`` are far; for compact-support
-   kernels a far pair must also be separated by more than the support, so the far field is
-   *exactly* the bare Coulomb (or bare ring) field and the softening is an exact near-field
-   correction. Fixed capacities; overflow is detected, never silent (see below).
-   Optionally the angle shrinks with node size (``theta_decay`` = g): a node of level l holds
-   n_l = n_leaf 2^(L - l) particles and is tested with theta_l = theta (n_l / n_leaf)^-g, i.e.
-   theta at the leaves and 2^-g smaller per level upwards. At a fixed angle the M2L error of a
-   far pair grows with the node's charge, ~ n^(1/3) theta^(p+3) (charge ~ n, distance ~
-   n^(1/3) / theta), so every level adds a similar error and deep trees lose accuracy level by
-   level; a size-dependent angle (after W. Dehnen, J. Comput. Phys. 179, 27 (2002), whose
-   theta depends on the node mass) evens this out. Measured (3d, uniform, cubic kernel, 2 CPU
-   cores, docs/benchmarks/tree.json): at N = 1e5, g = 0.1 and theta 0.76 give median error
-   9.8e-4 in 1.03 s against 1.0e-3 in 1.07 s at g = 0, theta 0.7; at N = 1e4 it is slower at
-   equal error (theta 0.7: 1.1e-3 in 0.093 s against 8.9e-4 in 0.091 s at g = 0, theta 0.65:
-   few levels to even out), so the default is g = 0.
-4. **Far field**: multipole -> local (Taylor) expansion at the target node, total order p (default 4)
-   (``multipole.m2l_radial`` for 3-D radial Green's functions; ``ring_multipole.ring_m2l`` for
-   rings, derivatives of the elliptic-integral kernel by autodiff), shifted down the tree (L2L)
-   and evaluated at the particles (L2P).
-5. **Near field**: leaf pairs that were never separated, summed exactly with the pair kernel of
-   ``jaxspark.field.pair`` / ``jaxspark.field.axisym`` (the same functions as the direct sum), in
-   chunks (``lax.scan`` with rematerialised bodies: O(N) memory in reverse mode too).
+Contract: jit-, grad- (positions, charges, softening) and vmap-able; the tree geometry carries no
+gradient. Interaction lists have static sizes (``TreeCapacity``): called with concrete arrays the
+capacities grow until nothing overflows; under jit/grad/vmap an overflow returns NaN everywhere
+(never a truncated sum) and ``return_info=True`` reports the counts needed
+(``TreeCapacity.from_info``). Bad input: theta must be a concrete float in (0, 1]; a
+``max_depth`` too small for the particles, or all particles at one point, raises.
 
-Far-field kernel per softening (exact unless noted):
-  coulomb, kernel (cubic, quintic, wendland_*) -> bare Coulomb / bare ring beyond the support;
-  alpha (3d) -> the alpha potential arctan(alpha/r)/alpha expanded itself;
-  alpha (axisym) and plummer -> the Plummer point / lifted ring expanded itself; with a
-  per-particle h (N,) the far pairs use the node-mean h of each side, (hbar_A + hbar_B)/2
-  (approximate: the pair kernel uses (h_i + h_j)/2; the difference decays as h^2/r^2).
-
-Everything is jit-able and differentiable (``jax.grad`` w.r.t. positions, charges and the
-softening lengths): the tree geometry is piecewise constant and carries no gradient, the
-expansions and the near sums do. ``vmap`` works (over charges the tree is built once).
-
-Capacities and overflow. The interaction lists have static sizes (``TreeCapacity``). Called with
-concrete arrays, ``tree_electric_field`` grows them automatically until nothing overflows
-(each new size compiles once; sizes are remembered). Under ``jit`` / ``grad`` / ``vmap`` the
-capacity is static (``capacity=`` or the default for theta); if it overflows, the returned field
-is NaN everywhere (never a silently truncated sum) and ``return_info=True`` reports the counts
-needed: build a ``TreeCapacity`` from them outside jit (``TreeCapacity.from_info``).
-
-Bad input: theta must be a concrete float in (0, 1] (theta > 1 lets expansions diverge);
-a ``max_depth`` that cannot hold the particles raises; all particles at one point (concrete)
-raises, since no pair can ever be separated (use ``method="direct"``).
+Derivations, far-field kernels per softening and measured accuracy/cost:
+docs/internals/field.tree.md and docs/benchmarks/tree.json.
 """
 
 from __future__ import annotations

@@ -1,137 +1,22 @@
-"""The paper's case study: the tip of a leader discharge in air (PAPER.md section 3).
+"""The paper's case study: the tip of a leader discharge in air (docs/paper.md section 3).
 
-Geometry
---------
-Axisymmetric (r, z) rings in a 20 cm x 20 cm domain, r in [0, 0.2] m (the symmetry axis is the
-left edge), z in [-0.1, 0.1] m. The channel tip is a negative point charge on the axis at
-mid-height, (r, z) = (0, 0). Background gas: dry air at 1 atm and 300 K,
-N = p / (k_B T) = 2.446e25 m^-3. Default run length t_end = 1.25e-7 s (the paper's Fig. 3).
+Axisymmetric (r, z) rings in a 20 cm square (r in [0, 0.2] m, z in [-0.1, 0.1] m); the channel
+tip is a negative point charge Q on the axis at (0, 0) in dry air at 1 atm, 300 K
+(N = 2.446e25 m^-3); t_end = 1.25e-7 s. The initial state is derived, not given by the paper:
+a tip of potential U = 100 kV and surface field E_max = 1.5e7 V/m (Q = -4 pi eps0 U^2 / E_max),
+seed electrons n_s = 1e9 m^-3 where E > E_k (alpha = eta), Raether–Meek-capped avalanches along
+the radial field screened by their own space charge, E(rho) = (|Q| - e N(rho)) / (4 pi eps0
+rho^2), and model particles sampled from the resulting charge density with the central charge
+refitted to the field (``fit_central_charge``).
 
-The initial state, derived (the paper's refs. 2-3 are not available)
---------------------------------------------------------------------
-Everything below is spherically symmetric about the tip; rho = |x - x_tip| is the distance
-from the tip. alpha, eta = eta2 + eta3 are the Morrow-Lowke (1997) ionisation and attachment
-coefficients at the gas density N (``jaxspark.chemistry.air.morrow_lowke``).
+Models (``model``): ``"net"`` (default, n = 46) is the paper's one species of net-charge particles
+moving with momentum (eq. 2, drag to the gas, ion charge-to-mass ratio) and energy (eq. 3); the
+run stops at a steady state (power against collisional loss, mean velocity; ``SteadyState``) or
+at t_end. ``"multi"`` carries electrons, positive and negative ions with the Morrow–Lowke
+mechanism in the local-field approximation.
 
-1. Tip charge. The tip is the end of a conducting channel: a sphere of radius ``a`` at potential
-   ``U`` (with respect to infinity), Q = -4 pi eps0 a U, whose surface field U / a equals the
-   space-charge-limited field of an ionisation front, E_max = 1.5e7 V/m (streamer and leader
-   heads: 1.2-1.7e7 V/m, air.md section 5). Then a = U / E_max and Q = -4 pi eps0 U^2 / E_max.
-   U = 100 kV is our choice of the potential of a leader head with respect to its
-   surroundings: the low end of laboratory leaders (0.1-1 MV). The paper's 20 cm box sets that
-   end: at 1 MV the ionisation zone (r_i = 16 cm) would not fit in it. Derived:
-   a = 6.67 mm, Q = -7.42e-8 C.
-2. Breakdown field E_k: alpha(E_k) = eta(E_k) = 2.633e6 V/m at N (26.3 kV/cm; air.md section 1
-   quotes 26.91 kV/cm at 2.5e25 m^-3). Ionisation radius of the bare tip (air.md 4.8):
-   r_i = sqrt(|Q| / (4 pi eps0 E_k)) = U / sqrt(E_max E_k) = 1.59 cm.
-3. Seed electrons. Free electrons at the natural ion-pair density of ground-level air,
-   n_s = 1e9 m^-3 (1e3 cm^-3: cosmic rays and radioactivity; in fields near E_k the O2^-
-   carriers detach within tens of ns, air.md section 3), fill the region where E > E_k.
-4. Avalanches, outward along the radial field lines. A seed electron at rho' drifts outward
-   (the tip is negative) and multiplies as exp(integral of (alpha - eta) drho). N(rho) is the
-   number of electrons that have crossed the sphere of radius rho, S(rho) the number of seeds
-   inside it:
-       dS/drho = 4 pi rho^2 n_s [E > E_k]
-       dN/drho = dS/drho + (alpha - eta) N                        (the avalanche integral)
-   capped at the Raether-Meek limit (air.md 4.7): an avalanche stops multiplying when it holds
-   exp(K_RM) electrons, K_RM = 18, i.e. N <= exp(K_RM) S; at the cap
-       dN/drho = dS/drho + min((alpha - eta) N, (exp(K_RM) - 1) dS/drho).
-   Ionisations and attachments split the net growth in the ratio alpha : eta. Beyond the zone
-   (alpha < eta) the electrons attach and N decays.
-5. Polarisation and the self-consistent field. Every ionisation leaves a positive ion where it
-   happens, every attachment a negative ion, and the electrons move on: the charge left inside
-   the sphere rho is exactly Q_enc(rho) = e N(rho) (charge conservation; Gauss). So the field
-   the avalanches see is the tip's field screened by their own space charge,
-       E(rho) = (|Q| - e N(rho)) / (4 pi eps0 rho^2)   (pointing towards the tip),
-   and alpha, eta above are evaluated in that field (one ODE, integrated outward from a).
-   Densities (m^-3): n_+ = (dS + d(ionisations)) / (4 pi rho^2 drho),
-   n_-(+ n_e) = d(attachments) / (4 pi rho^2 drho); net charge density
-   rho_q = e dN/drho / (4 pi rho^2) [C/m^3]: positive and largest next to the tip, where the
-   capped avalanches leave e n_s exp(K_RM) = 1.05e-2 C/m^3 of positive space charge (a plateau
-   from a to r_edge, n_+ = 6.9e16 m^-3; the first avalanches from the seeds just outside the
-   tip reach the cap together, a 0.15 mm layer at 0.2 C/m^3); negative in the attachment
-   shell outside the zone (down to -3.4e-3 C/m^3 at 1.16 cm). The screened zone ends at
-   r_edge = 1.08 cm (E = E_k; the bare r_i is 1.59 cm), where the space charge has cancelled
-   54 % of the tip charge: +4.0e-8 C inside, -4.0e-8 C outside; the total net charge is zero
-   (all electrons attach inside the 10 cm ball: Q_enc(10 cm) < 1e-50 C).
-6. Species at t = 0 (multi-species model): positive ions n_+; inside r_edge the attached
-   charge is negative ions, outside it still free electrons (the attachment time there,
-   20-100 ns, is comparable to t_end), distributed where they will attach.
-7. Model particles (the paper): n particles at random with the charged-particle density
-   n_+ + n_- + n_e as the weight (``weight="charged"``; ``"net"`` uses |rho_q|) -- sampled in
-   3-D about the tip (inverse CDF in rho times 4 pi rho^2, cos(theta) uniform), which is the
-   ring-volume-weighted (2 pi r) sampling of the (r, z) half plane -- inside the 10 cm ball
-   that fits in the domain. A particle at rho_k stands for the net charge
-   q_k = rho_q(rho_k) / N_model(rho_k), N_model = n w / integral(w dV) (the paper's
-   q_k = (n_+ - n_- - n_e) / N); with ``exact_charge`` the positive and negative particles are
-   rescaled (separately) to carry exactly the positive and negative net charge of the profile.
-   Smoothing lengths h_k = h_eta N_model^(-1/3).
-8. Central charge. The tip charge of the run, Q_c, is fitted so that it and the particle charges
-   reproduce the initial (screened) field: least squares over sample points on a polar grid
-   (rho from a to 10 cm), each point weighted by 1 / |E_target|^2 (relative error), field of
-   the particles from ``jaxspark.field.field_at`` with the scene's softening and kernel. The
-   Gauss estimate Q + Q_enc(10 cm) - sum(q_k) is reported beside it. For the default n = 46,
-   seed 0: 6 positive particles (6.7e-9 C each) and 40 negative ones (-1.0e-9 C on average),
-   Q_c = -6.73e-8 C = 0.91 Q with a 22 % RMS field residual; the residual falls as ~n^-1/2
-   (15 % at 200, 9 % at 1000, 4 % at 4000) and Q_c -> Q. The fit is made for the scene's own
-   seed; :func:`state_and_params` gives the state and refitted charge for any other key.
-
-Two models (``model``): ``"net"`` -- the paper's one species of net-charge particles (signed
-counts of elementary charges; default, n = 46); ``"multi"`` -- electrons, positive and negative
-ions with the Morrow-Lowke mechanism ("air_morrow_lowke"), n particles split between the species
-in proportion to their total numbers.
-
-How the net-charge particles move (PAPER.md 3.2, eqs. 2-3; session-2 review)
-----------------------------------------------------------------------------
-9. Momentum (eq. 2). The paper gives a model particle the mass M_k = m_i Q_k / e_i, so a
-   net-charge particle has the charge-to-mass ratio of the species that carries the net charge.
-   Once the electrons have attached (inside 10 cm, item 5) that is the ions: m_i = 28.85 u
-   (lumped N2+/O2+). ``motion="momentum"`` (default) integrates eq. 2 with drag to the gas at
-   rest, M dv/dt = Q E - M nu v, exactly over each step (``jaxspark.transport.
-   exact_drag_update``), nu = e / (m_i mu_+) = 1.4e10 1/s from the Morrow-Lowke positive-ion
-   mobility mu_+ = 2.34 cm^2/(V s) x N0/N (negative net charge moves the other way at the same
-   mobility: O2- has 1.86-2.7, a 20 % difference we do not resolve in one species). Inertia
-   relaxes in 1/nu = 70 ps << the 1 ns step, so the particles move at the ion drift speed
-   mu_+ |E| <= 3.6e5 cm/s (at the tip surface field); ``motion="drift"`` is that local-field
-   limit directly. Neither can reach the paper's 4.6e8 cm/s, an ionisation-front speed
-   (air.md section 5), not a drift speed of anything in air.
-10. Energy (eq. 3). ``Scene.energy`` is on: each particle's ion temperature obeys
-    (3/2) k |c| dT/dt = H - |c| nu' k (T - T_gas) with H the drag (Joule) heating and
-    nu' = 3 e / (M_g mu_+) = 4.2e10 1/s (M_g = 28.96 u, dry air): the value for which the
-    steady state is Wannier's ion temperature (3/2) k (T - T_gas) = M_g v_d^2 / 2
-    (:func:`ion_energy_exchange_frequency`; tested). Before session 2 the scene ran without the
-    energy equation, where the step hands all Joule heat to the gas at once: the collisional
-    loss equalled the field power at every step and criterion (a) held *by construction*
-    (the summary showed a balance of exactly 0). Now the loss lags the heating by the thermal
-    relaxation time (2 nu'/3)^-1 = 36 ps and (a) holds *by physics*, once the ion temperatures
-    are steady (in the default run the first 1 ns step is 7 % out of balance, the second
-    0.4 %, later ones < 0.01 %). The "multi" model keeps the local-field approximation (no energy equation:
-    there (a) holds by construction and (b) decides). The Joule heating of the net model counts
-    only the net charge: where positive and negative ions overlap it underestimates the
-    conduction current e (n+ mu+ + n- mu-) E; in the initial zone they barely overlap (item 5).
-
-Steady state (PAPER.md 3.2): the run stops when over a trailing window (``steady_window``,
-10 ns) (a) the power the charged particles draw from the field and their collisional loss agree
-within ``power_rtol`` (5 %) and (b) the magnitude of the whole-system mean particle velocity
-changes by less than ``velocity_rtol`` (2 %, (max - min) / mean over the window); otherwise at
-t_end. :class:`SteadyState` holds the settings, :func:`steady_state_reached` evaluates them,
-:func:`steady_state_stop` is the run's stop criterion (``LeaderTipInitial.make_stop``; ``jaxspark
-run`` uses it; the stop reason names both criteria with their values). The step is bounded by
-``dt_max`` = steady_window / 10 = 1 ns (no physical limiter binds: CFL h/v >= 10 ns at the
-tip's surface field, dielectric relaxation eps0 / (|rho_q| mu) >= 185 ns at the largest initial
-charge density). The net model checks that at build time (both >= 10 dt_max) and then fixes the
-step at dt_max (``Solver.dt_fixed``): the same steps as the adaptive control (checked: the
-default run's window power, 478.3914847399637 W, to all 16 digits), without the SPH
-neighbour list that only the dielectric limiter needs -- whose single cutoff (2 max h, from
-the sparsest outer particle) would make it all-pairs for n >= 5000. The fixed step is valid
-while the ions move little (0.5 mm in 125 ns); for much longer runs set ``dt_max`` near those
-times, which keeps the adaptive step. Observables are recorded every step and the criteria
-checked every 10 steps. What stops the default run: both criteria at t = 20 ns, the first
-check whose record spans a full window (the ions cross the avalanche zone in ~ 5 us, so in 10 ns their mean
-velocity changes ~ 0.5 %); the paper's run went on to 125 ns (~ 160 steps). Criterion (b) over
-a 10 ns window is therefore a weak test for a system that evolves on microseconds: it says the
-fast transients (inertia 70 ps, ion heating 36 ps) are over, not that the zone has stopped
-evolving. Use ``--set steady_window=...`` or ``--t-end`` for longer runs.
+The full derivation with every number, the choices behind them and what limits them:
+docs/scenes/leader_tip.md. Units: SI throughout (CGS only in comparisons with the paper).
 """
 
 from __future__ import annotations
