@@ -507,41 +507,6 @@ def schedule_scene(scene: Scene, schedule: Schedule) -> Scene:
 # =============================================================================================
 # the differentiable rollout
 # =============================================================================================
-#: Policy of the per-step ``jax.checkpoint``: keep each step's self field ((n, d) floats, named
-#: "self_field" in jaxspark.step.environment) so rematerialising the step in the backward pass
-#: does not redo the O(n^2) field sum (its VJP still recomputes the sum's pair terms, inside the
-#: field's own per-block checkpoint). Measured on the leader tip: see docs/gradients.md, Cost.
-SAVE_FIELD = jax.checkpoint_policies.save_only_these_names("self_field")
-
-
-#: ``checkpoint="sqrt"``: the steps inside a block of ~sqrt(n) steps keep their residuals (no
-#: per-step checkpoint) when sqrt(n) steps' residuals, traced once (``_step_residual_bytes``),
-#: stay below this many bytes: the backward pass then recomputes each step once instead of
-#: twice, and the block length becomes sqrt(n carry bytes / residual bytes) (least memory).
-#: Leader tip (n = 46): ~0.3 MB of residuals per step (an upper bound), 4 kB of carry.
-SQRT_INNER_BYTES = 64 * 2**20
-
-
-def _step_residual_bytes(fn, *args) -> int:
-    """Bytes of the residuals reverse mode saves for one un-checkpointed call ``fn(*args)``
-    (traced on abstract values: nothing runs; an upper bound, inputs are counted too)."""
-    spec = jax.tree_util.tree_map(
-        lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a)), args)
-    # the VJP closure is a pytree whose leaves are the residuals
-    res = jax.eval_shape(lambda *a: jax.vjp(fn, *a)[1], *spec)
-    return int(sum(math.prod(a.shape) * jnp.dtype(a.dtype).itemsize
-                   for a in jax.tree_util.tree_leaves(res)))
-
-
-def _cut(tree, flag):
-    """stop_gradient on the float leaves of ``tree`` where ``flag`` (a traced bool)."""
-    def f(a):
-        if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating):
-            return jnp.where(flag, jax.lax.stop_gradient(a), a)
-        return a
-    return jax.tree_util.tree_map(f, tree)
-
-
 def schedule_rollout(scene: Scene, state, params, t_stop, nbrs=None, *,
                      checkpoint: str = "step", gradient_window: Optional[int] = None,
                      observables: Optional[Sequence[str]] = None,
@@ -555,70 +520,18 @@ def schedule_rollout(scene: Scene, state, params, t_stop, nbrs=None, *,
     checkpoint: "none" | "step" (jax.checkpoint per step) | "sqrt" (blocks of ~sqrt(n) steps
     checkpointed again); gradient_window W: stop_gradient on the state every W steps.
     """
-    from .run import _accumulate, _observe, _reset_block, init_carry
-    from .step import make_step
+    from .scan import init_carry, scan_steps
 
     if checkpoint not in CHECKPOINTS:
         raise _err("checkpoint", checkpoint, f"one of {CHECKPOINTS}")
-    step_fn = make_step(scene).step_fn
-    names = tuple(OBSERVABLES if observables is None else observables)
-    extra = dict(extra_observables or {})
-    t_stop = jnp.asarray(t_stop, state.positions.dtype)
-    n = int(t_stop.shape[0])
     if gradient_window is not None and int(gradient_window) < 1:
         raise _err("gradient_window", gradient_window, "a number of steps >= 1")
-    W = int(gradient_window) if gradient_window else 0
-    cuts = (jnp.arange(n) % W == 0) & (jnp.arange(n) > 0) if W else jnp.zeros((n,), bool)
-
-    def one_p(params, c, x):
-        ts, cut = x
-        st, nb, carry = c
-        if W:
-            st = _cut(st, cut)
-        new, nb2, info = step_fn(st, params, nb, ts)
-        carry = _accumulate(_reset_block(carry), info)
-        full = _observe(scene, new, info, carry)
-        obs = {k: full[k] for k in names}
-        for k, fn in extra.items():
-            obs[k] = jnp.asarray(fn(scene, new))
-        return (new, nb2, carry), obs
-
-    def one(c, x):
-        return one_p(params, c, x)
-
-    body = jax.checkpoint(one, policy=SAVE_FIELD) if checkpoint in ("step", "sqrt") else one
-    c0 = (state, nbrs, init_carry(scene, state))
-    if checkpoint != "sqrt" or n < 4:
-        (st, nb, _), obs = jax.lax.scan(body, c0, (t_stop, cuts))
-        return st, nb, obs
-    K = int(math.ceil(math.sqrt(n)))
-    res = _step_residual_bytes(one_p, params, c0, (t_stop[0], cuts[0]))
-    if K * res <= SQRT_INNER_BYTES:
-        # a block's residuals are small: keep them rather than recompute each step, and size
-        # the blocks for the least memory, n/K carries + K steps' residuals:
-        # K = sqrt(n carry / residuals) (leader tip: K = 1, 4, 7 at T = 100, 1000, 3000; also
-        # the fastest: one block's residuals stay in cache)
-        body = one
-        carry = sum(math.prod(jnp.shape(a)) * jnp.dtype(jnp.result_type(a)).itemsize
-                    for a in jax.tree_util.tree_leaves(c0))
-        K = max(1, min(K, int(round(math.sqrt(n * carry / max(res, 1))))))
-    G = int(math.ceil(n / K))
-    pad = G * K - n
-    # padding steps end at the last t_stop: dt = 0, nothing moves (rows dropped below)
-    ts = jnp.concatenate([t_stop, jnp.full((pad,), t_stop[-1], t_stop.dtype)]).reshape(G, K)
-    cs = jnp.concatenate([cuts, jnp.zeros((pad,), bool)]).reshape(G, K)
-
-    # short blocks (<= 4) of un-checkpointed steps are unrolled: no per-step residual stacking
-    # in a loop (leader tip, T = 1000: grad 3.8x -> 3.4x the forward; compile 9 s -> 24 s;
-    # a partial unroll of longer blocks only compiled longer)
-    unroll = K if (body is one and K <= 4) else 1
-
-    @jax.checkpoint
-    def group(c, x):
-        return jax.lax.scan(body, c, x, unroll=unroll)
-
-    (st, nb, _), obs = jax.lax.scan(group, c0, (ts, cs))
-    obs = jax.tree_util.tree_map(lambda a: a.reshape((G * K,) + a.shape[2:])[:n], obs)
+    names = tuple(OBSERVABLES if observables is None else observables)
+    t_stop = jnp.asarray(t_stop, state.positions.dtype)
+    (st, nb, _), obs = scan_steps(scene, state, params, nbrs, init_carry(scene, state), t_stop,
+                                  k=1, guard=False, checkpoint=checkpoint,
+                                  gradient_window=gradient_window, observables=names,
+                                  extra_observables=extra_observables)
     return st, nb, obs
 
 

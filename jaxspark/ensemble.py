@@ -222,16 +222,16 @@ def ensemble(scene: Scene, keys=None, params=None, *, states=None, t_end: Option
     batch_states = _stack_states([states[i] for i in idx])
     batch_params = jax.tree_util.tree_map(lambda a: a[jnp.asarray(idx)], p_batched)
 
-    from .run import _chunk_shape, _scan_steps, init_carry
+    from .scan import chunk_shape, init_carry, scan_steps
 
-    n_blocks, kk = _chunk_shape(scene, chunk)
+    n_blocks, kk = chunk_shape(scene, chunk)
     t_stop = jnp.asarray(t_end, batch_states.positions.dtype)
     never = jnp.asarray(np.iinfo(np.int32).max, jnp.int32)
 
     def member(state, p, nb, carry):
-        # jaxspark.run.rollout's body, keeping the neighbour list (overflow check) and the carry
-        (st, nb2, carry2), obs = _scan_steps(scene, state, p, nb, carry, t_stop, never,
-                                             n_blocks, kk)
+        # jaxspark.run.rollout's scan, keeping the neighbour list (overflow check) and the carry
+        (st, nb2, carry2), obs = scan_steps(scene, state, p, nb, carry, t_stop, n_blocks=n_blocks,
+                                            k=kk, step_stop=never)
         if nb2 is None:
             return st, nb2, carry2, obs, jnp.asarray(False)
         from .neighbors import overflowed  # (jax_md import only for scenes with neighbours)

@@ -39,10 +39,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import diagnostics as dg
-from .scene import LIMITERS, Scene
+from .scene import Scene
 from .state import State
 from .units import ELEMENTARY_CHARGE
-from .step import StepInfo, make_step
+from .scan import GUARDED_FIELDS, chunk_shape, init_carry, scan_steps
+from .step import make_step
 
 _log = logging.getLogger("jaxspark")
 
@@ -86,23 +87,6 @@ class Chunk(NamedTuple):
     units: dict = OBSERVABLE_UNITS
 
 
-# =============================================================================================
-def init_carry(scene: Scene, state: State) -> dict:
-    """Cumulative ledger accumulators (zeros) plus the energy stores at the start."""
-    dtype = state.counts.dtype
-    z = jnp.zeros((), dtype)
-    zs = jnp.zeros((scene.n_species,), dtype)
-    carry = {k: z for k in dg.LEDGER_TERMS}
-    carry.update(outflow_charge=zs, outflow_counts=zs, chemistry_counts=zs,
-                 block_work=z, block_joule=z, block_loss=z, block_time=z,
-                 block_limiters=jnp.zeros((len(LIMITERS),), jnp.int32))
-    carry["stored0"] = dg.stored_energy(scene, state)
-    carry.update(_no_fault(state))
-    carry["charge0"] = dg.total_charge(scene, state)
-    carry["field_overflow"] = jnp.asarray(False)
-    return carry
-
-
 #: Relative closure beyond which :func:`iterate` warns (once per run) that a ledger drifts.
 LEDGER_RTOL = {"energy": 1e-4, "charge": 1e-9}
 
@@ -134,34 +118,6 @@ def ledger_closure(scene: Scene, state: State, carry: dict, obs: Optional[dict] 
     return out
 
 
-#: Per-particle State fields the NaN / Inf guard checks (index = ``fault_quantity``), plus time.
-GUARDED_FIELDS = ("positions", "velocities", "counts", "temperature", "gas_temperature",
-                  "vib_energy", "h", "time")
-
-
-def _no_fault(state: State) -> dict:
-    """Guard record: ``fault_step`` = -1 until a step produces a non-finite value."""
-    return {"fault_step": jnp.asarray(-1, jnp.int32), "fault_quantity": jnp.asarray(0, jnp.int32),
-            "fault_particle": jnp.asarray(0, jnp.int32),
-            "fault_time": jnp.zeros((), state.positions.dtype)}
-
-
-def _first_fault(old: State, new: State):
-    """(any, quantity index, particle index) of the first non-finite value of ``new`` among the
-    particles alive in ``old`` (dead particles' values are never used)."""
-    n = old.positions.shape[0]
-    rows = []
-    for name in GUARDED_FIELDS[:-1]:
-        x = jnp.reshape(getattr(new, name), (n, -1))
-        rows.append(~jnp.all(jnp.isfinite(x), axis=1) & old.alive)
-    rows.append(jnp.broadcast_to(~jnp.isfinite(new.time), (n,)))
-    bad = jnp.stack(rows)                      # (Q, N)
-    per_q = jnp.any(bad, axis=1)
-    q = jnp.argmax(per_q).astype(jnp.int32)
-    k = jnp.argmax(bad[q]).astype(jnp.int32)
-    return jnp.any(per_q), q, k
-
-
 def fault_message(carry: dict) -> Optional[str]:
     """The guard's one-line message, or None if no step produced a non-finite value."""
     s = int(carry["fault_step"])
@@ -173,111 +129,6 @@ def fault_message(carry: dict) -> Optional[str]:
             f"the run stopped and keeps the state after step {s}")
 
 
-def _accumulate(carry: dict, info: StepInfo) -> dict:
-    out = dict(carry)
-    for k in dg.LEDGER_TERMS + ("outflow_charge", "outflow_counts", "chemistry_counts"):
-        out[k] = carry[k] + getattr(info, k)
-    out["block_work"] = carry["block_work"] + info.work
-    out["block_joule"] = carry["block_joule"] + info.joule
-    out["block_loss"] = carry["block_loss"] + info.loss
-    out["block_time"] = carry["block_time"] + info.dt
-    ran = (info.dt > 0).astype(jnp.int32)
-    out["block_limiters"] = carry["block_limiters"].at[info.limiter].add(ran)
-    return out
-
-
-def _observe(scene: Scene, state: State, info: StepInfo, carry: dict) -> dict:
-    stored = dg.stored_energy(scene, state)
-    bt = carry["block_time"]
-    safe = jnp.where(bt > 0, bt, 1.0)
-    rate = lambda x: jnp.where(bt > 0, x / safe, 0.0)  # noqa: E731
-    obs = {
-        "time": state.time,
-        "step": state.step,
-        "dt": info.dt,
-        "limiter": info.limiter,
-        "limiter_counts": carry["block_limiters"],
-        "charge": dg.total_charge(scene, state),
-        "counts": dg.total_counts(scene, state),
-        "net_charge": dg.net_charge(scene, state),
-        "power": rate(carry["block_work"]),
-        "joule_power": rate(carry["block_joule"]),
-        "collisional_loss": rate(carry["block_loss"]),
-        "mean_velocity": dg.mean_velocity(state),
-        "n_alive": jnp.sum(state.alive.astype(jnp.int32)),
-        "kinetic": stored["kinetic"],
-        "thermal": stored["thermal"],
-        "vibrational": stored["vibrational"],
-        "outflow_charge": carry["outflow_charge"],
-        "chemistry_counts": carry["chemistry_counts"],
-    }
-    for k in dg.LEDGER_TERMS:
-        obs["ledger_" + k] = carry[k]
-    obs["ledger_residual"] = dg.ledger_residual(carry["stored0"], stored, carry)
-    scale = sum(jnp.abs(carry[k]) for k in dg.LEDGER_TERMS if k != "joule") + sum(
-        jnp.abs(stored[k] - carry["stored0"][k]) for k in stored)
-    obs["ledger_scale"] = scale
-    return obs
-
-
-def _reset_block(carry):
-    out = dict(carry)
-    for k in ("block_work", "block_joule", "block_loss", "block_time", "block_limiters"):
-        out[k] = jnp.zeros_like(carry[k])
-    return out
-
-
-def _scan_steps(scene: Scene, state, params, nbrs, carry, t_stop, step_stop, n_blocks: int, k: int):
-    """n_blocks x k steps; returns ((state, nbrs, carry), observables stacked over blocks)."""
-    step_fn = make_step(scene).step_fn
-
-    # keep each step's self field (named in jaxspark.step.environment): the backward pass then
-    # rematerialises the step without redoing the O(n^2) sum (17 % faster grad, leader tip)
-    @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names("self_field"))
-    def one(state, nbrs, carry):
-        new, nbrs2, info = step_fn(state, params, nbrs, t_stop)
-        run = (state.step < step_stop) & (carry["fault_step"] < 0)
-        # NaN / Inf guard: a step that produces a non-finite value is not taken; the first such
-        # step is recorded and every later step of the run is frozen (the last good state stays)
-        bad, q, p = _first_fault(state, new)
-        bad = jax.lax.stop_gradient(bad & run)
-        carry = dict(carry)
-        # a tree-list overflow (NaN field) also freezes the run; the host grows the lists and
-        # recomputes the chunk (see iterate)
-        ovf = jax.lax.stop_gradient(jnp.asarray(info.field_overflow) & run)
-        if "field_overflow" in carry:
-            carry["field_overflow"] = carry["field_overflow"] | ovf
-        bad = bad | ovf
-        carry["fault_step"] = jnp.where(bad, state.step.astype(jnp.int32), carry["fault_step"])
-        carry["fault_quantity"] = jnp.where(bad, q, carry["fault_quantity"])
-        carry["fault_particle"] = jnp.where(bad, p, carry["fault_particle"])
-        carry["fault_time"] = jnp.where(bad, jax.lax.stop_gradient(state.time), carry["fault_time"])
-        run = run & ~bad
-        new = jax.tree_util.tree_map(lambda a, b: jnp.where(run, a, b), new, state)
-        info = jax.tree_util.tree_map(lambda a: jnp.where(run, a, jnp.zeros_like(a)), info)
-        info = info._replace(overflow=info.overflow & run)
-        return new, nbrs2, _accumulate(carry, info), info
-
-    def inner(c, _):
-        state, nbrs, carry = c
-        state, nbrs, carry, info = one(state, nbrs, carry)
-        return (state, nbrs, carry), info
-
-    def outer(c, _):
-        state, nbrs, carry = c
-        carry = _reset_block(carry)
-        (state, nbrs, carry), infos = jax.lax.scan(inner, (state, nbrs, carry), None, length=k)
-        last = jax.tree_util.tree_map(lambda a: a[-1], infos)
-        # dt / limiter of the last step that ran in this block
-        ran = infos.dt > 0
-        idx = jnp.where(jnp.any(ran), k - 1 - jnp.argmax(ran[::-1]), k - 1)
-        last = last._replace(dt=infos.dt[idx], limiter=infos.limiter[idx])
-        obs = _observe(scene, state, last, carry)
-        return (state, nbrs, carry), obs
-
-    return jax.lax.scan(outer, (state, nbrs, carry), None, length=n_blocks)
-
-
 @functools.lru_cache(maxsize=64)
 def _compiled_init_carry(scene: Scene):
     """init_carry as one compiled call (eagerly its ~20 small ops each compile once per scene)."""
@@ -287,7 +138,8 @@ def _compiled_init_carry(scene: Scene):
 @functools.lru_cache(maxsize=64)
 def _compiled_chunk(scene: Scene, n_blocks: int, k: int):
     def chunk(state, params, nbrs, carry, t_stop, step_stop):
-        return _scan_steps(scene, state, params, nbrs, carry, t_stop, step_stop, n_blocks, k)
+        return scan_steps(scene, state, params, nbrs, carry, t_stop, n_blocks=n_blocks, k=k,
+                          step_stop=step_stop)
 
     return jax.jit(chunk)
 
@@ -358,14 +210,6 @@ def dynamics_scene(scene: Scene, params):
     return dataclasses.replace(scene, **changes), params
 
 
-def _chunk_shape(scene: Scene, chunk_steps: int):
-    k = int(scene.observe_every)
-    L = int(chunk_steps)
-    if L % k:
-        k = math.gcd(L, k)
-    return L // k, k
-
-
 # =============================================================================================
 def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
             n_steps: Optional[int] = None, chunk_steps: Optional[int] = None,
@@ -394,7 +238,7 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
     if carry is None:
         carry = _compiled_init_carry(scene)(state)
     chunk_steps = int(chunk_steps or scene.chunk_steps)
-    n_blocks, k = _chunk_shape(scene, chunk_steps)
+    n_blocks, k = chunk_shape(scene, chunk_steps)
     # compile against the scene's dynamics only: a new seed (or a refitted tip charge) reuses
     # the compiled chunk instead of recompiling it
     dyn, dyn_params = dynamics_scene(scene, params)
@@ -510,10 +354,10 @@ def rollout(scene: Scene, state: State, params, n_steps: int, nbrs=None, t_stop=
     ``make_step(scene).neighbors(state)`` beforehand (with room to spare) and check
     ``neighbors.overflowed`` afterwards if the scene uses neighbours. jit / vmap / grad-able.
     """
-    n_blocks, k = _chunk_shape(scene, int(n_steps))
+    n_blocks, k = chunk_shape(scene, int(n_steps))
     carry = init_carry(scene, state)
-    (state, nbrs, carry), obs = _scan_steps(scene, state, params, nbrs, carry,
-                                            jnp.asarray(t_stop, state.positions.dtype),
-                                            jnp.asarray(np.iinfo(np.int32).max, jnp.int32),
-                                            n_blocks, k)
+    (state, nbrs, carry), obs = scan_steps(scene, state, params, nbrs, carry,
+                                           jnp.asarray(t_stop, state.positions.dtype),
+                                           n_blocks=n_blocks, k=k,
+                                           step_stop=jnp.asarray(np.iinfo(np.int32).max, jnp.int32))
     return state, obs
