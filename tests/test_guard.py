@@ -12,6 +12,7 @@ import pytest
 import jaxspark
 import jaxspark.scenes as scenes
 from jaxspark import run as jrun
+from jaxspark.scan import GUARDED_FIELDS, first_fault
 
 
 @pytest.fixture(scope="module")
@@ -21,16 +22,16 @@ def small():
 
 def test_first_fault_names_quantity_and_particle(small):
     s0 = small.initial_state()
-    assert not bool(jrun._first_fault(s0, s0)[0])
+    assert not bool(first_fault(s0, s0)[0])
     bad = s0._replace(temperature=s0.temperature.at[5].set(jnp.nan),
                       counts=s0.counts.at[9].set(jnp.inf))
-    any_bad, q, k = jrun._first_fault(s0, bad)
+    any_bad, q, k = first_fault(s0, bad)
     # counts come before temperature in GUARDED_FIELDS: the first bad quantity is reported
-    assert bool(any_bad) and jrun.GUARDED_FIELDS[int(q)] == "counts" and int(k) == 9
+    assert bool(any_bad) and GUARDED_FIELDS[int(q)] == "counts" and int(k) == 9
     # a dead particle's values are never used, so they do not trip the guard
     dead = s0._replace(alive=s0.alive.at[9].set(False))
-    any_bad, q, k = jrun._first_fault(dead, bad)
-    assert jrun.GUARDED_FIELDS[int(q)] == "temperature" and int(k) == 5
+    any_bad, q, k = first_fault(dead, bad)
+    assert GUARDED_FIELDS[int(q)] == "temperature" and int(k) == 5
 
 
 def test_run_stops_at_the_first_bad_step_and_keeps_the_last_good_state(small):
