@@ -14,8 +14,8 @@ the whole block when k = 1, keeping the step's "self_field" (:data:`SAVE_FIELD`)
 stores one state per step and never redoes the O(n^2) field sum); "sqrt" (groups of ~sqrt(B)
 blocks checkpointed again: memory ~ 2 sqrt(B) states; when a group's residuals fit in
 :data:`SQRT_INNER_BYTES` the blocks inside a group are not checkpointed and the group length
-minimises the memory). Padding blocks of "sqrt" end at the last ``t_stop``; their rows are
-dropped.
+minimises the memory). Padding steps of "sqrt" end at the last ``t_stop`` (per-step t_stop)
+or are not taken (scalar t_stop); their rows are dropped.
 """
 
 from __future__ import annotations
@@ -244,6 +244,11 @@ def scan_steps(scene: Scene, state: State, params, nbrs, carry: dict, t_stop, *,
         raise ValueError(f"gradient_window: got {gradient_window!r}; expected a number of "
                          "steps >= 1")
     W = int(gradient_window) if gradient_window else 0
+    grouped = checkpoint == "sqrt" and n_blocks >= 4
+    if grouped and not per_step:
+        # padding steps of the groups must not advance past the n_blocks x k steps asked for
+        end = state.step + n_blocks * k
+        step_stop = end if step_stop is None else jnp.minimum(step_stop, end)
     step_fn = make_step(scene).step_fn
     names = None if observables is None else tuple(observables)
     extra = dict(extra_observables or {})
@@ -306,7 +311,7 @@ def scan_steps(scene: Scene, state: State, params, nbrs, carry: dict, t_stop, *,
         cuts = (i % W == 0) & (i > 0)
     else:
         cuts = None
-    if checkpoint != "sqrt" or n_blocks < 4:
+    if not grouped:
         xs = (shaped(ts, (n_blocks,)), shaped(cuts, (n_blocks,)))
         return jax.lax.scan(body, c0, xs, length=n_blocks)
 
@@ -324,7 +329,8 @@ def scan_steps(scene: Scene, state: State, params, nbrs, carry: dict, t_stop, *,
     pad = (G * K - n_blocks) * k
     if ts is None:
         ts = jnp.full((n_blocks * k,), t_stop, state.positions.dtype)
-    # padding steps end at the last t_stop (with a fixed schedule: dt = 0, nothing moves)
+    # padding steps end at the last t_stop (fixed / frozen schedules: dt = 0, nothing moves;
+    # with a scalar t_stop they are past step_stop)
     ts = jnp.concatenate([ts, jnp.full((pad,), ts[-1], ts.dtype)])
     if cuts is not None:
         cuts = jnp.concatenate([cuts, jnp.zeros((pad,), bool)])

@@ -65,7 +65,7 @@ def calibrate(scene: Optional[Scene] = None, data=None, fit=None, *, t_end: Opti
               identifiability_threshold: float = 1.0, capacity_multiplier: float = 1.0,
               max_reallocations: int = 3, config_text: str = "",
               problem: Optional[CalibrationProblem] = None) -> CalibrationResult:
-    """Fit log-multipliers of ``scene``'s params to ``data`` (see the module docstring).
+    """Fit log-multipliers of ``scene``'s params to ``data`` (see :mod:`jaxspark.calibrate`).
 
     Returns a :class:`CalibrationResult`. With ``history`` the loss / parameter history, the
     data and the result are written to that HDF5 file. A non-finite loss stops the fit, keeps

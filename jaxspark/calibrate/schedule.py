@@ -3,7 +3,8 @@
 A :class:`Schedule` is the end time of every step: ``"fixed"`` (steps of dt plus the data
 times inserted as step ends), ``"frozen"`` (the adaptive steps of an undifferentiated run at
 the starting params, then held fixed: stop_gradient on the adaptive dt) or ``"adaptive"``
-(the scene's own step-size control inside the differentiated run; gradients flow through dt).
+(the scene's own step-size control inside the differentiated run; gradients flow through dt;
+for the study in docs/gradients.md, not recommended for fitting).
 :func:`schedule_rollout` runs one step per entry on ``jaxspark.scan.scan_steps`` (observed
 every step, no fault guard: a non-finite value reaches the residuals) with its checkpoint
 policy (``jaxspark.scan.CHECKPOINTS``) and ``gradient_window`` (truncated back-propagation;
