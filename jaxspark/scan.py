@@ -32,7 +32,8 @@ from .scene import LIMITERS, Scene
 from .state import State
 from .step import StepInfo, make_step
 
-__all__ = ["scan_steps", "chunk_shape", "init_carry", "observe", "first_fault", "GUARDED_FIELDS", "CHECKPOINTS",
+__all__ = ["scan_steps", "chunk_shape", "init_carry", "accumulate", "reset_block", "observe",
+           "first_fault", "GUARDED_FIELDS", "CHECKPOINTS",
            "SAVE_FIELD", "SQRT_INNER_BYTES", "step_residual_bytes"]
 
 #: checkpoint policies of :func:`scan_steps`
