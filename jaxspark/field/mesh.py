@@ -1,0 +1,562 @@
+"""Particle-mesh field in a bounded box: deposit, fast Poisson / Helmholtz solve, interpolate.
+
+Equation (SI): (lap - lambda^2) phi = -f on the Boundary's box with its side conditions;
+Poisson is lambda = 0, f = rho / eps0 (rho in C/m^3, phi in V, E = -grad phi in V/m).
+
+Mesh (``mesh = (n0, n1)``, coordinate 0 = r or x, coordinate 1 = z or y):
+- coordinate 0 is cell-centred: x0_i = lo0 + (i + 1/2) d0, i < n0, d0 = L0 / n0; its sides are
+  faces (the axis r = 0 in axisym: zero face area, the finite-volume symmetry row);
+- coordinate 1 is node-centred between the electrodes: x1_k = lo1 + k d1, k <= n1, d1 = L1 / n1;
+  both its sides must be Dirichlet planes (the fast solve: a discrete sine transform).
+Discrete operator, second order, finite-volume form in coordinate 0 with metric g (g = r in
+axisym, 1 in 2d):
+    [g_{i+1/2}(phi_{i+1} - phi_i) - g_{i-1/2}(phi_i - phi_{i-1})] / (g_i d0^2)
+    + (phi_{k+1} - 2 phi_k + phi_{k-1}) / d1^2 - lambda^2 phi = -f,
+with g_{-1/2} = 0 at the axis, zero flux at a Neumann face and a ghost value 2V - phi at a
+Dirichlet face. Solved directly: DST-I along coordinate 1 (jnp.fft on the odd extension), then
+one tridiagonal system along coordinate 0 per sine mode (jax.lax.linalg.tridiagonal_solve).
+
+Particles. A particle at p with smoothing length h and charge Q (a ring in axisym, a line per
+metre in 2d) is spread over the mesh with weights w_ij = g(x_i) f(|x_ij - p| / h) / sum, f the
+kernel shape, over the particle's stencil in the meridional (or x, y) plane, the axis side
+unfolded (x0 < 0 is the ring's far side and folds back onto |x0|). For a particle on the axis
+this is exactly the 3-D kernel blob; for a >> h the ring's cross-section smeared over the
+kernel. Mirror nodes beyond a side carry the image: even (charge +) at the axis and Neumann
+faces, odd (charge -) at Dirichlet sides. The field at a particle is the same weighted sum of
+the mesh field (E_r with the mirror's sign), so a particle's own charge exerts no force on it
+in free space (images do act); the potential is the same sum of the mesh potential.
+Everything is linear in the charges and smooth in the positions: jit, vmap and grad go
+through. Arbitrary points (``field_at`` without ``target_h``) use bilinear interpolation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..kernels import get_kernel
+from ..units import EPS0
+from .boundary import Boundary
+
+__all__ = [
+    "MeshLayout",
+    "mesh_coordinates",
+    "deposit",
+    "helmholtz_solve",
+    "poisson_solve",
+    "mesh_field",
+    "interpolate",
+    "electric_field",
+    "electric_potential",
+    "field_at",
+    "potential_at",
+    "MESH_KERNELS",
+]
+
+MESH_KERNELS = ("cubic", "quintic", "wendland_c2", "wendland_c4")
+_GEOMETRIES = ("axisym", "2d")
+
+
+@dataclass(frozen=True)
+class MeshLayout:
+    """Static mesh description: the Boundary and the cell / interval counts (n0, n1)."""
+
+    boundary: Boundary
+    mesh: tuple
+
+    @property
+    def geometry(self) -> str:
+        return self.boundary.geometry
+
+    @property
+    def spacing(self) -> tuple:
+        return self.boundary.spacing(self.mesh)
+
+    @property
+    def shape(self) -> tuple:
+        """Shape of every mesh array: (n0 cells, n1 + 1 nodes)."""
+        return (self.mesh[0], self.mesh[1] + 1)
+
+
+def check_solver_support(boundary: Boundary) -> None:
+    """ValueError unless the fast solver handles this Boundary: geometry axisym or 2d, both
+    coordinate-1 sides Dirichlet, coordinate-0 sides axis / Neumann / Dirichlet."""
+    if not isinstance(boundary, Boundary):
+        raise ValueError(f"boundary: expected a jaxspark.field.Boundary, got {type(boundary).__name__}")
+    if boundary.geometry not in _GEOMETRIES:
+        raise ValueError(
+            f"method='mesh': geometry {boundary.geometry!r} is not supported by the mesh solver yet "
+            f"(supported: {list(_GEOMETRIES)}); use method='direct' or 'tree' (free space)"
+        )
+    c0, c1 = boundary.coords
+    for (kind, _), name in zip(boundary.axis_sides(1), (f"{c1}_min", f"{c1}_max")):
+        if kind != "dirichlet":
+            raise ValueError(
+                f"method='mesh': side {name} is {kind!r}; the mesh solver needs Dirichlet planes (a potential "
+                f"in V) on both {c1} sides"
+            )
+    for (kind, _), name in zip(boundary.axis_sides(0), (f"{c0}_min", f"{c0}_max")):
+        if kind not in ("axis", "neumann", "dirichlet"):
+            raise ValueError(
+                f"method='mesh': side {name} is {kind!r}; the mesh solver supports 'neumann' or a Dirichlet "
+                f"potential there"
+            )
+
+
+def mesh_coordinates(boundary: Boundary, mesh) -> tuple:
+    """(x0 cell centres (n0,), x1 nodes (n1 + 1,)) in m (numpy)."""
+    (lo0, hi0), (lo1, hi1) = boundary.box
+    n0, n1 = mesh
+    d0, d1 = (hi0 - lo0) / n0, (hi1 - lo1) / n1
+    return lo0 + (np.arange(n0) + 0.5) * d0, lo1 + np.arange(n1 + 1) * d1
+
+
+# ------------------------------------------------------------------------------------------------
+# the transforms and the solve
+# ------------------------------------------------------------------------------------------------
+def _dst1(x):
+    """DST-I along the last axis: y_m = sum_{k=1}^{M} x_k sin(pi m k / (M + 1)), m = 1..M."""
+    m = x.shape[-1]
+    z = jnp.zeros(x.shape[:-1] + (1,), x.dtype)
+    v = jnp.concatenate([z, x, z, -x[..., ::-1]], axis=-1)
+    return -0.5 * jnp.imag(jnp.fft.rfft(v, axis=-1))[..., 1 : m + 1]
+
+
+def _metric(layout: MeshLayout):
+    """(g at centres (n0,), g at faces (n0 + 1,)) as numpy: r in axisym, 1 in 2d."""
+    n0 = layout.mesh[0]
+    lo0 = layout.boundary.box[0][0]
+    d0 = layout.spacing[0]
+    if layout.geometry == "axisym":
+        return (np.arange(n0) + 0.5) * d0, np.arange(n0 + 1) * d0
+    return np.ones(n0), np.ones(n0 + 1)
+
+
+def _tridiagonal(layout: MeshLayout):
+    """The coordinate-0 operator rows (lower, diag, upper) (n0,) and the Dirichlet-face
+    right-hand-side coefficients (c_lo, c_hi) (n0,) such that a face potential V enters as
+    + c V (numpy, float64)."""
+    n0 = layout.mesh[0]
+    d0 = layout.spacing[0]
+    gc, gf = _metric(layout)
+    lower = gf[:-1] / (gc * d0 * d0)
+    upper = gf[1:] / (gc * d0 * d0)
+    diag = -(lower + upper)
+    lower = lower.copy()
+    upper = upper.copy()
+    c_lo, c_hi = np.zeros(n0), np.zeros(n0)
+    (klo, _), (khi, _) = layout.boundary.axis_sides(0)
+    # face lo (row 0): the ghost value phi_-1 = 2V - phi_0 (Dirichlet) or phi_0 (zero flux)
+    if klo == "dirichlet":
+        diag[0] -= lower[0]  # -g(phi_0 - (2V - phi_0)) = -2 g phi_0 + 2 g V
+        c_lo[0] = 2.0 * lower[0]
+    else:
+        diag[0] += lower[0]
+    if khi == "dirichlet":
+        diag[-1] -= upper[-1]
+        c_hi[-1] = 2.0 * upper[-1]
+    else:
+        diag[-1] += upper[-1]
+    lower[0] = 0.0
+    upper[-1] = 0.0
+    return lower, diag, upper, c_lo, c_hi
+
+
+def _solve(f, lam2, layout: MeshLayout):
+    """phi (n0, n1 + 1) with (L - lam2) phi = -f on the interior, walls at their potentials."""
+    n0, n1 = layout.mesh
+    d1 = layout.spacing[1]
+    dtype = f.dtype
+    (_, v0lo), (_, v0hi) = layout.boundary.axis_sides(0)
+    (_, v1lo), (_, v1hi) = layout.boundary.axis_sides(1)
+    lower, diag, upper, c_lo, c_hi = _tridiagonal(layout)
+    g = f[:, 1:n1]
+    # known boundary values moved to the right-hand side (the equation is L phi = -g)
+    g = g.at[:, 0].add(v1lo / d1**2).at[:, -1].add(v1hi / d1**2)
+    if v0lo != 0.0 or v0hi != 0.0:
+        g = g + jnp.asarray(c_lo * v0lo + c_hi * v0hi, dtype)[:, None]
+    gh = _dst1(g)  # (n0, M)
+    m = np.arange(1, n1)
+    mu = -(4.0 / d1**2) * np.sin(np.pi * m / (2.0 * n1)) ** 2  # (M,)
+    dl = jnp.broadcast_to(jnp.asarray(lower, dtype), (n1 - 1, n0))
+    du = jnp.broadcast_to(jnp.asarray(upper, dtype), (n1 - 1, n0))
+    dd = jnp.asarray(diag, dtype)[None, :] + jnp.asarray(mu, dtype)[:, None] - lam2
+    ph = jax.lax.linalg.tridiagonal_solve(dl, dd, du, -gh.T[:, :, None])[:, :, 0]  # (M, n0)
+    phi = _dst1(ph.T) * (2.0 / n1)  # (n0, M)
+    lo = jnp.full((n0, 1), v1lo, dtype)
+    hi = jnp.full((n0, 1), v1hi, dtype)
+    return jnp.concatenate([lo, phi, hi], axis=1)
+
+
+def _gradient(phi, layout: MeshLayout):
+    """(E0, E1) = -grad phi on the mesh (n0, n1 + 1) each, second-order differences (one-sided
+    at the walls, the axis / Neumann ghost phi_-1 = phi_0, a quadratic through the Dirichlet
+    face value)."""
+    d0, d1 = layout.spacing
+    (klo, vlo), (khi, vhi) = layout.boundary.axis_sides(0)
+    inner = phi[2:] - phi[:-2]
+    if klo == "dirichlet":
+        first = (-4.0 / 3.0 * vlo + phi[0] + phi[1] / 3.0) * 2.0  # 2 d0 * dphi/dx at the cell centre
+    else:
+        first = phi[1] - phi[0]
+    if khi == "dirichlet":
+        last = (4.0 / 3.0 * vhi - phi[-1] - phi[-2] / 3.0) * 2.0
+    else:
+        last = phi[-1] - phi[-2]
+    e0 = -jnp.concatenate([first[None], inner, last[None]], axis=0) / (2.0 * d0)
+    mid = phi[:, 2:] - phi[:, :-2]
+    lo = -3.0 * phi[:, 0] + 4.0 * phi[:, 1] - phi[:, 2]
+    hi = 3.0 * phi[:, -1] - 4.0 * phi[:, -2] + phi[:, -3]
+    e1 = -jnp.concatenate([lo[:, None], mid, hi[:, None]], axis=1) / (2.0 * d1)
+    return e0, e1
+
+
+# ------------------------------------------------------------------------------------------------
+# stencils: indices, mirrors, weights
+# ------------------------------------------------------------------------------------------------
+def _mirror(idx, n, side_lo, side_hi, centred: bool):
+    """Mapped index and the mirror signs for one coordinate.
+
+    Returns (index, s_charge, s_normal, s_tangential, s_phi, o_phi): the image's charge sign,
+    the signs of the field component along / across this coordinate and of the potential
+    (phi_image = s_phi phi + o_phi). centred: cells (mirror -i-1, 2n-1-i) else nodes
+    (0..n; mirror -k, 2n-k)."""
+    last = n - 1 if centred else n
+    below = idx < 0
+    above = idx > last
+    if centred:
+        mapped = jnp.where(below, -idx - 1, jnp.where(above, 2 * n - 1 - idx, idx))
+    else:
+        mapped = jnp.where(below, -idx, jnp.where(above, 2 * n - idx, idx))
+    mapped = jnp.clip(mapped, 0, last)
+
+    def signs(side):
+        kind, v = side
+        if kind == "dirichlet":
+            return (-1.0, 1.0, -1.0, -1.0, 2.0 * v)
+        return (1.0, -1.0, 1.0, 1.0, 0.0)
+
+    sl, sh = signs(side_lo), signs(side_hi)
+    inside = (1.0, 1.0, 1.0, 1.0, 0.0)
+    out = tuple(jnp.where(below, a, jnp.where(above, b, c)) for a, b, c in zip(sl, sh, inside))
+    return (mapped,) + tuple(out)
+
+
+def stencil_width(layout: MeshLayout, support_radius: float) -> tuple:
+    """Static stencil widths (w0, w1) covering a kernel of radius support_radius (m)."""
+    return tuple(2 * int(math.ceil(support_radius / d - 1e-12)) for d in layout.spacing)
+
+
+def _stencil(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
+    """Per point: flat indices (M, w0 w1), weights (M, w0 w1) summing to 1, and the mirror sign
+    arrays (charge, E0, E1, phi sign, phi offset), each (M, w0 w1)."""
+    (lo0, _), (lo1, _) = layout.boundary.box
+    d0, d1 = layout.spacing
+    n0, n1 = layout.mesh
+    w0, w1 = widths
+    dtype = points.dtype
+    u0 = (points[:, 0] - lo0) / d0 - 0.5
+    u1 = (points[:, 1] - lo1) / d1
+    b0 = jnp.floor(jax.lax.stop_gradient(u0)).astype(jnp.int32) - w0 // 2 + 1
+    b1 = jnp.floor(jax.lax.stop_gradient(u1)).astype(jnp.int32) - w1 // 2 + 1
+    i0 = b0[:, None] + jnp.arange(w0, dtype=jnp.int32)[None, :]  # (M, w0)
+    i1 = b1[:, None] + jnp.arange(w1, dtype=jnp.int32)[None, :]  # (M, w1)
+    s0 = i0.astype(dtype) - u0[:, None]  # offsets in cells (x_i - p) / d
+    s1 = i1.astype(dtype) - u1[:, None]
+    if bilinear:
+        a0 = jnp.maximum(1.0 - jnp.abs(s0), 0.0)
+        a1 = jnp.maximum(1.0 - jnp.abs(s1), 0.0)
+        w = a0[:, :, None] * a1[:, None, :]
+    else:
+        k = get_kernel(kernel)
+        dim = 3 if layout.geometry == "axisym" else 2
+        x0 = (i0.astype(dtype) + 0.5) * d0 + lo0  # signed cell centres (x0 < 0: across the axis)
+        dx0 = (s0 * d0)[:, :, None]
+        dx1 = (s1 * d1)[:, None, :]
+        hh = jnp.reshape(h, (-1, 1, 1)) if jnp.ndim(h) else h
+        rho2 = (dx0 * dx0 + dx1 * dx1) / (hh * hh)
+        qd = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1.0))
+        qd = jnp.where(rho2 > 0, qd, 0.0)
+        fk = k.f(qd, dim)
+        if layout.geometry == "axisym":
+            fk = fk * jnp.abs(x0)[:, :, None]
+        w = fk / jnp.sum(fk, axis=(1, 2), keepdims=True)
+    side0 = layout.boundary.axis_sides(0)
+    side1 = layout.boundary.axis_sides(1)
+    m0 = _mirror(i0, n0, side0[0], side0[1], centred=True)
+    m1 = _mirror(i1, n1, side1[0], side1[1], centred=False)
+    flat = (m0[0][:, :, None] * (n1 + 1) + m1[0][:, None, :]).reshape(points.shape[0], -1)
+    qsign = (m0[1][:, :, None] * m1[1][:, None, :]).reshape(flat.shape)
+    e0sign = (m0[2][:, :, None] * m1[3][:, None, :]).reshape(flat.shape)
+    e1sign = (m0[3][:, :, None] * m1[2][:, None, :]).reshape(flat.shape)
+    # phi_image = s0 (s1 phi + o1) + o0
+    psign = (m0[4][:, :, None] * m1[4][:, None, :]).reshape(flat.shape)
+    poff = (m0[4][:, :, None] * m1[5][:, None, :] + m0[5][:, :, None]).reshape(flat.shape)
+    return flat, w.reshape(flat.shape), qsign, e0sign, e1sign, psign, poff
+
+
+def _deposit_core(points, values, h, layout, widths, kernel):
+    """Mesh density (n0, n1 + 1): values (M,) spread with the kernel weights, per unit volume
+    (2 pi r d0 d1 in axisym, d0 d1 in 2d)."""
+    flat, w, qs, *_ = _stencil(points, layout, widths, h, kernel, bilinear=False)
+    n = layout.shape[0] * layout.shape[1]
+    amt = (values[:, None] * w * qs).reshape(-1)
+    cells = jnp.zeros((n,), amt.dtype).at[flat.reshape(-1)].add(amt).reshape(layout.shape)
+    d0, d1 = layout.spacing
+    gc, _ = _metric(layout)
+    vol = gc * d0 * d1 * (2.0 * math.pi if layout.geometry == "axisym" else 1.0)
+    return cells / jnp.asarray(vol, cells.dtype)[:, None]
+
+
+def _gather(values_flat, flat, w, sign, offset=None):
+    v = values_flat[flat] * sign
+    if offset is not None:
+        v = v + offset
+    return jnp.sum(v * w, axis=1)
+
+
+# ------------------------------------------------------------------------------------------------
+# jitted pipelines
+# ------------------------------------------------------------------------------------------------
+def _pipeline(positions, charges, h, targets, target_h, *, layout, kernel, widths, twidths, kind, bilinear):
+    rho = _deposit_core(positions, charges, h, layout, widths, kernel)
+    phi = _solve(rho / EPS0, 0.0, layout)
+    st = _stencil(targets, layout, twidths, target_h, kernel, bilinear)
+    flat, w, _, e0s, e1s, ps, po = st
+    if kind == "potential":
+        return _gather(phi.reshape(-1), flat, w, ps, po)
+    e0, e1 = _gradient(phi, layout)
+    return jnp.stack([_gather(e0.reshape(-1), flat, w, e0s), _gather(e1.reshape(-1), flat, w, e1s)], axis=1)
+
+
+_pipeline_jit = jax.jit(
+    _pipeline, static_argnames=("layout", "kernel", "widths", "twidths", "kind", "bilinear")
+)
+
+
+# ------------------------------------------------------------------------------------------------
+# validation
+# ------------------------------------------------------------------------------------------------
+def _concrete(x):
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        return np.asarray(x)
+    except Exception:  # pragma: no cover
+        return None
+
+
+def _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask, name="positions"):
+    """Validate and return (layout, kernel name, stencil widths)."""
+    check_solver_support(boundary)
+    geometry = boundary.geometry
+    shp = tuple(jnp.shape(positions))
+    if len(shp) != 2 or shp[1] != 2:
+        raise ValueError(f"{name}: expected shape (N, 2) for geometry {geometry!r}, got {shp}")
+    n = shp[0]
+    if tuple(jnp.shape(charges)) != (n,):
+        raise ValueError(f"charges: expected shape ({n},), got {tuple(jnp.shape(charges))}")
+    if kernel not in MESH_KERNELS:
+        raise ValueError(
+            f"kernel: method='mesh' deposits with a compact SPH kernel; expected one of {list(MESH_KERNELS)}, got {kernel!r}"
+        )
+    if h is None:
+        raise ValueError("h: method='mesh' needs the smoothing length h (scalar or (N,)) in m")
+    if jnp.shape(h) not in ((), (n,)):
+        raise ValueError(f"h: expected a scalar or shape ({n},), got shape {jnp.shape(h)}")
+    if mask is not None and tuple(jnp.shape(mask)) != (n,):
+        raise ValueError(f"mask: expected shape ({n},) of bool, got {tuple(jnp.shape(mask))}")
+    boundary.check_mesh(mesh)
+    layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
+    hv = _concrete(h)
+    k = get_kernel(kernel)
+    if hv is not None:
+        if not (np.all(np.isfinite(hv)) and np.all(hv > 0)):
+            raise ValueError(f"h: expected finite smoothing lengths > 0 m, got {np.ravel(hv)[:3].tolist()}")
+        boundary.check_mesh(mesh, h_min=float(np.min(hv)))
+        hmax = float(np.max(hv))
+        if h_max is not None and hmax > float(h_max) * (1 + 1e-12):
+            raise ValueError(f"h_max: {h_max!r} m is below the largest h = {hmax!r} m")
+        hmax = hmax if h_max is None else float(h_max)
+    elif h_max is None:
+        raise ValueError(
+            "h_max: h is traced (under jit / grad), so the static stencil size cannot be read from it; "
+            "pass h_max= (a float >= every h, m)"
+        )
+    else:
+        hmax = float(h_max)
+    widths = stencil_width(layout, k.support * hmax)
+    for w, nn, c in zip(widths, layout.mesh, boundary.coords):
+        if w >= nn:
+            raise ValueError(f"mesh: the kernel stencil ({w} points along {c}) must be smaller than the mesh ({nn})")
+    boundary.check_contains(positions, name)
+    return layout, k.name, widths
+
+
+def _masked(charges, mask):
+    charges = jnp.asarray(charges)
+    return charges if mask is None else jnp.where(mask, charges, jnp.zeros_like(charges))
+
+
+def _dtype(positions):
+    return jnp.result_type(positions, float)
+
+
+# ------------------------------------------------------------------------------------------------
+# public API
+# ------------------------------------------------------------------------------------------------
+def electric_field(positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
+                   h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
+    """Field at each particle, E (N, 2) [V/m], from the particles' charge and the electrodes.
+
+    positions (N, 2) m ((r, z) rings in axisym, (x, y) lines in 2d; inside ``boundary.box``);
+    charges (N,) C (C/m in 2d); kernel, h (scalar or (N,) m): the deposit / interpolation
+    kernel; mesh (n0, n1) cells x intervals, spacing <= min h. The particle's own charge is on
+    the mesh too: by the symmetric deposit / interpolation it exerts no force on itself in free
+    space, only its images in the walls do. h_max: static bound on h (needed when h is traced).
+    mask (N,) bool: dead particles carry no charge. Works under jit / vmap / grad.
+    """
+    _check_geometry_arg(geometry, boundary)
+    layout, kname, widths = _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    dt = _dtype(positions)
+    pos = jnp.asarray(positions, dt)
+    hh = jnp.asarray(h, dt)
+    return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
+                         widths=widths, twidths=widths, kind="field", bilinear=False)
+
+
+def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
+                       h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
+    """Potential at each particle (N,) [V]: the kernel-weighted mesh potential (own charge and
+    electrodes included; see ``electric_field``)."""
+    _check_geometry_arg(geometry, boundary)
+    layout, kname, widths = _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    dt = _dtype(positions)
+    pos = jnp.asarray(positions, dt)
+    hh = jnp.asarray(h, dt)
+    return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
+                         widths=widths, twidths=widths, kind="potential", bilinear=False)
+
+
+def _targets_args(targets, positions, layout, kname, h, target_h, h_max):
+    dt = _dtype(positions)
+    t = jnp.asarray(targets, dt)
+    if tuple(t.shape[1:]) != (2,) or t.ndim != 2:
+        raise ValueError(f"targets: expected shape (M, 2), got {tuple(t.shape)}")
+    layout.boundary.check_contains(targets, "targets")
+    if target_h is None:
+        return t, jnp.asarray(1.0, dt), (2, 2), True
+    tv = _concrete(target_h)
+    if jnp.shape(target_h) not in ((), (t.shape[0],)):
+        raise ValueError(f"target_h: expected a scalar or shape ({t.shape[0]},), got {jnp.shape(target_h)}")
+    if tv is not None:
+        layout.boundary.check_mesh(layout.mesh, h_min=float(np.min(tv)))
+        hm = float(np.max(tv))
+    elif h_max is not None:
+        hm = float(h_max)
+    else:
+        raise ValueError("h_max: target_h is traced; pass h_max= (a float >= every target_h, m)")
+    return t, jnp.asarray(target_h, dt), stencil_width(layout, get_kernel(kname).support * hm), False
+
+
+def field_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
+             target_h=None, h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
+    """Field (M, 2) [V/m] at target points inside the box: bilinear interpolation of the mesh
+    field, or the kernel-weighted sum with smoothing length ``target_h`` (as at particles)."""
+    _check_geometry_arg(geometry, boundary)
+    layout, kname, widths = _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
+    dt = _dtype(positions)
+    return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(_masked(charges, mask), dt), jnp.asarray(h, dt), t,
+                         th, layout=layout, kernel=kname, widths=widths, twidths=tw, kind="field", bilinear=bil)
+
+
+def potential_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
+                 target_h=None, h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
+    """Potential (M,) [V] at target points (see ``field_at``)."""
+    _check_geometry_arg(geometry, boundary)
+    layout, kname, widths = _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
+    dt = _dtype(positions)
+    return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(_masked(charges, mask), dt), jnp.asarray(h, dt), t,
+                         th, layout=layout, kernel=kname, widths=widths, twidths=tw, kind="potential", bilinear=bil)
+
+
+def _check_geometry_arg(geometry, boundary):
+    if geometry is not None and isinstance(boundary, Boundary) and geometry != boundary.geometry:
+        raise ValueError(f"geometry: {geometry!r} differs from the Boundary's geometry {boundary.geometry!r}")
+
+
+# --- mesh-level building blocks -------------------------------------------------------------------
+def deposit(positions, values, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
+            h_max: Optional[float] = None):
+    """Density on the mesh (n0, n1 + 1) [values / m^3 in axisym (values per ring), / m^2 in 2d]:
+    each particle's value spread with its kernel weights (see the module docstring)."""
+    layout, kname, widths = _check_mesh_args(positions, values, boundary, mesh, kernel, h, h_max, None)
+    dt = _dtype(positions)
+    return _deposit_jit(jnp.asarray(positions, dt), jnp.asarray(values, dt), jnp.asarray(h, dt), layout, widths, kname)
+
+
+_deposit_jit = jax.jit(_deposit_core, static_argnums=(3, 4, 5))
+
+
+def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
+    """phi (n0, n1 + 1) with (lap - lam^2) phi = -source on the box, the Boundary's side
+    conditions (its Dirichlet values, in the units of phi; ``boundary.homogeneous()`` for zero).
+
+    source (n0, n1 + 1) on the mesh points (``mesh_coordinates``; wall-node values unused);
+    lam >= 0 [1/m] (traced allowed). lam = 0 is Poisson. Linear, differentiable in source and lam.
+    """
+    check_solver_support(boundary)
+    boundary.check_mesh(mesh)
+    layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
+    src = jnp.asarray(source)
+    src = src.astype(jnp.result_type(src, float))
+    if tuple(src.shape) != layout.shape:
+        raise ValueError(f"source: expected the mesh shape {layout.shape} (n0 cells, n1 + 1 nodes), got {tuple(src.shape)}")
+    lv = _concrete(lam)
+    if lv is not None and not (np.ndim(lv) == 0 and np.isfinite(lv) and lv >= 0):
+        raise ValueError(f"lam: expected a scalar screening constant >= 0 1/m, got {lam!r}")
+    lam = jnp.asarray(lam, src.dtype)
+    return _solve_jit(src, lam * lam, layout)
+
+
+_solve_jit = jax.jit(_solve, static_argnums=(2,))
+
+
+def poisson_solve(rho, *, boundary: Boundary, mesh):
+    """phi (n0, n1 + 1) [V] with lap phi = -rho / eps0 (rho C/m^3 on the mesh; electrodes at
+    their potentials)."""
+    return helmholtz_solve(jnp.asarray(rho) / EPS0, 0.0, boundary=boundary, mesh=mesh)
+
+
+def mesh_field(phi, *, boundary: Boundary, mesh):
+    """(E0, E1) = -grad phi on the mesh, each (n0, n1 + 1) [V/m] (second-order differences)."""
+    layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
+    return _gradient(jnp.asarray(phi), layout)
+
+
+def interpolate(values, points, *, boundary: Boundary, mesh, kind: str = "scalar", kernel: Optional[str] = None,
+                h=None, h_max: Optional[float] = None):
+    """Mesh values (n0, n1 + 1) at points (M, 2): bilinear (kernel None) or kernel-weighted with h.
+
+    kind: "scalar" (a density-like field, even mirrors), "potential" (Dirichlet mirrors 2V - phi)."""
+    layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
+    pts = jnp.asarray(points)
+    pts = pts.astype(jnp.result_type(pts, float))
+    if kernel is None:
+        widths, bil, hh = (2, 2), True, jnp.asarray(1.0, pts.dtype)
+    else:
+        hv = _concrete(h)
+        hm = float(np.max(hv)) if hv is not None else float(h_max)
+        widths, bil, hh = stencil_width(layout, get_kernel(kernel).support * hm), False, jnp.asarray(h, pts.dtype)
+    flat, w, qs, _, _, ps, po = _stencil(pts, layout, widths, hh, kernel, bil)
+    v = jnp.asarray(values).reshape(-1)
+    if kind == "potential":
+        return _gather(v, flat, w, ps, po)
+    return _gather(v, flat, w, jnp.abs(qs))
