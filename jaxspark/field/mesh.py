@@ -16,15 +16,15 @@ with g_{-1/2} = 0 at the axis, zero flux at a Neumann face and a ghost value 2V 
 Dirichlet face. Solved directly: DST-I along coordinate 1 (jnp.fft on the odd extension), then
 one tridiagonal system along coordinate 0 per sine mode (jax.lax.linalg.tridiagonal_solve).
 
-Particles. A particle at p with smoothing length h and charge Q (a ring in axisym, a line per
-metre in 2d) is spread over the mesh with weights w_ij = g(x_i) f(|x_ij - p| / h) / sum, f the
-kernel shape, over the particle's stencil in the meridional (or x, y) plane, the axis side
-unfolded (x0 < 0 is the ring's far side and folds back onto |x0|). For a particle on the axis
-this is exactly the 3-D kernel blob; for a >> h the ring's cross-section smeared over the
-kernel. Mirror nodes beyond a side carry the image: even (charge +) at the axis and Neumann
-faces, odd (charge -) at Dirichlet sides. The field at a particle is the same weighted sum of
-the mesh field (E_r with the mirror's sign), so a particle's own charge exerts no force on it
-in free space (images do act); the potential is the same sum of the mesh potential.
+Particles. In axisym a particle (a, z0) with smoothing length h and charge Q is the ring of
+points smeared over the 3-D kernel: density Q K(r, z), K the kernel averaged over the ring
+(``ring_kernel``; exactly the 3-D kernel blob on the axis, and outside the support exactly the
+thin ring's field). Cell charges Q r_i K_i / sum_j r_j K_j (normalised: charge is conserved).
+In 2d a line is spread with w_ij = f(|x_ij - p| / h) / sum. Mirror nodes beyond a side carry
+the image: even (charge +) at Neumann faces, odd (charge -) at Dirichlet sides. The field at a
+particle is the same weighted sum of the mesh field (E_r with the ring-averaged cos(phi)
+weights, so E_r = 0 on the axis), the potential the same sum of the mesh potential: a
+particle's own charge exerts no force on it in free space (images in the walls do act).
 Everything is linear in the charges and smooth in the positions: jit, vmap and grad go
 through. Arbitrary points (``field_at`` without ``target_h``) use bilinear interpolation.
 """
@@ -219,13 +219,14 @@ def _gradient(phi, layout: MeshLayout):
 # ------------------------------------------------------------------------------------------------
 # stencils: indices, mirrors, weights
 # ------------------------------------------------------------------------------------------------
-def _mirror(idx, n, side_lo, side_hi, centred: bool):
+def _mirror(idx, n, side_lo, side_hi, centred: bool, drop_axis: bool = False):
     """Mapped index and the mirror signs for one coordinate.
 
     Returns (index, s_charge, s_normal, s_tangential, s_phi, o_phi): the image's charge sign,
     the signs of the field component along / across this coordinate and of the potential
     (phi_image = s_phi phi + o_phi). centred: cells (mirror -i-1, 2n-1-i) else nodes
-    (0..n; mirror -k, 2n-k)."""
+    (0..n; mirror -k, 2n-k). drop_axis: points beyond the axis get weight 0 (the ring-averaged
+    kernel already covers them) instead of the even mirror."""
     last = n - 1 if centred else n
     below = idx < 0
     above = idx > last
@@ -237,6 +238,8 @@ def _mirror(idx, n, side_lo, side_hi, centred: bool):
 
     def signs(side):
         kind, v = side
+        if kind == "axis" and drop_axis:
+            return (0.0, 0.0, 0.0, 0.0, 0.0)
         if kind == "dirichlet":
             return (-1.0, 1.0, -1.0, -1.0, 2.0 * v)
         return (1.0, -1.0, 1.0, 1.0, 0.0)
@@ -252,9 +255,50 @@ def stencil_width(layout: MeshLayout, support_radius: float) -> tuple:
     return tuple(2 * int(math.ceil(support_radius / d - 1e-12)) for d in layout.spacing)
 
 
+RING_QUADRATURE = 8  # Gauss-Legendre points of the azimuthal ring average
+
+
+def ring_kernel(kernel, r, dz, a, h, n_quad: int = RING_QUADRATURE):
+    """Azimuthal averages of the 3-D kernel over a ring of radius a, seen from (r, dz):
+
+        K  = (1/pi) int_0^pi W3(rho(phi), h) dphi,  Kc = (1/pi) int_0^pi W3 cos(phi) dphi,
+        rho^2 = (r - a)^2 + dz^2 + 4 a r sin^2(phi / 2)                      [m^-3]
+
+    K is the density of a unit ring of kernel-smeared points (the particle's charge, exactly
+    the 3-D kernel at a = 0); Kc weights E_r (the radial field averaged over the smeared point
+    at phi = 0). Gauss-Legendre in t = phi/2 on [0, t_max], t_max where rho reaches the
+    support (finite gradients: the integrand vanishes smoothly there)."""
+    k = get_kernel(kernel)
+    rs = k.support * h
+    d2 = (r - a) ** 2 + dz**2
+    four_ar = 4.0 * a * r
+    room = rs * rs - d2
+    inside = room > 0
+    pos = four_ar > 0
+    u2 = jnp.where(inside & pos, room / jnp.where(pos, four_ar, 1.0), 2.0)
+    full = u2 >= 1.0
+    u = jnp.sqrt(jnp.where(full, 0.25, u2))
+    tmax = jnp.where(full, 0.5 * math.pi, jnp.arcsin(jnp.where(full, 0.5, u)))
+    x, w = np.polynomial.legendre.leggauss(n_quad)
+    kk = jnp.zeros_like(d2)
+    kc = jnp.zeros_like(d2)
+    for xi, wi in zip(x, w):
+        t = tmax * (0.5 * (xi + 1.0))
+        st = jnp.sin(t)
+        rho2 = d2 + four_ar * st * st
+        q2 = rho2 / (h * h)
+        qq = jnp.sqrt(jnp.where(q2 > 0, q2, 1.0))
+        wk = jnp.where(q2 > 0, k.f(qq, 3), k.f(jnp.zeros_like(qq), 3)) * (wi * 0.5)
+        kk = kk + wk
+        kc = kc + wk * (1.0 - 2.0 * st * st)
+    scale = jnp.where(inside, tmax * (2.0 / math.pi), 0.0) * (k.sigma[2] / h**3)
+    return kk * scale, kc * scale
+
+
 def _stencil(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
-    """Per point: flat indices (M, w0 w1), weights (M, w0 w1) summing to 1, and the mirror sign
-    arrays (charge, E0, E1, phi sign, phi offset), each (M, w0 w1)."""
+    """Per point: flat indices (M, w0 w1), weights (M, w0 w1) summing to 1, the E0 weights (the
+    ring's E_r average in axisym, else the same weights), and the mirror sign arrays (charge,
+    E0, E1, phi sign, phi offset), each (M, w0 w1)."""
     (lo0, _), (lo1, _) = layout.boundary.box
     d0, d1 = layout.spacing
     n0, n1 = layout.mesh
@@ -268,42 +312,53 @@ def _stencil(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
     i1 = b1[:, None] + jnp.arange(w1, dtype=jnp.int32)[None, :]  # (M, w1)
     s0 = i0.astype(dtype) - u0[:, None]  # offsets in cells (x_i - p) / d
     s1 = i1.astype(dtype) - u1[:, None]
+    axis_drop = (not bilinear) and layout.geometry == "axisym"
     if bilinear:
         a0 = jnp.maximum(1.0 - jnp.abs(s0), 0.0)
         a1 = jnp.maximum(1.0 - jnp.abs(s1), 0.0)
         w = a0[:, :, None] * a1[:, None, :]
+        wr = w
+    elif layout.geometry == "axisym":
+        r = ((i0.astype(dtype) + 0.5) * d0 + lo0)[:, :, None]  # cell centres (r < 0 dropped below)
+        dz = (s1 * d1)[:, None, :]
+        a = points[:, 0][:, None, None]
+        hh = jnp.reshape(h, (-1, 1, 1)) if jnp.ndim(h) else h
+        rpos = jnp.maximum(r, 0.0)
+        kk, kc = ring_kernel(kernel, rpos, dz, a, hh)
+        keep = (r > 0).astype(dtype)
+        norm = jnp.sum(kk * rpos * keep, axis=(1, 2), keepdims=True)
+        w = kk * rpos * keep / norm
+        wr = kc * rpos * keep / norm
     else:
         k = get_kernel(kernel)
-        dim = 3 if layout.geometry == "axisym" else 2
-        x0 = (i0.astype(dtype) + 0.5) * d0 + lo0  # signed cell centres (x0 < 0: across the axis)
         dx0 = (s0 * d0)[:, :, None]
         dx1 = (s1 * d1)[:, None, :]
         hh = jnp.reshape(h, (-1, 1, 1)) if jnp.ndim(h) else h
         rho2 = (dx0 * dx0 + dx1 * dx1) / (hh * hh)
         qd = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1.0))
         qd = jnp.where(rho2 > 0, qd, 0.0)
-        fk = k.f(qd, dim)
-        if layout.geometry == "axisym":
-            fk = fk * jnp.abs(x0)[:, :, None]
+        fk = k.f(qd, 2)
         w = fk / jnp.sum(fk, axis=(1, 2), keepdims=True)
+        wr = w
     side0 = layout.boundary.axis_sides(0)
     side1 = layout.boundary.axis_sides(1)
-    m0 = _mirror(i0, n0, side0[0], side0[1], centred=True)
+    m0 = _mirror(i0, n0, side0[0], side0[1], centred=True, drop_axis=axis_drop)
     m1 = _mirror(i1, n1, side1[0], side1[1], centred=False)
-    flat = (m0[0][:, :, None] * (n1 + 1) + m1[0][:, None, :]).reshape(points.shape[0], -1)
-    qsign = (m0[1][:, :, None] * m1[1][:, None, :]).reshape(flat.shape)
-    e0sign = (m0[2][:, :, None] * m1[3][:, None, :]).reshape(flat.shape)
-    e1sign = (m0[3][:, :, None] * m1[2][:, None, :]).reshape(flat.shape)
+    shape = (points.shape[0], w0 * w1)
+    flat = (m0[0][:, :, None] * (n1 + 1) + m1[0][:, None, :]).reshape(shape)
+    qsign = (m0[1][:, :, None] * m1[1][:, None, :]).reshape(shape)
+    e0sign = (m0[2][:, :, None] * m1[3][:, None, :]).reshape(shape)
+    e1sign = (m0[3][:, :, None] * m1[2][:, None, :]).reshape(shape)
     # phi_image = s0 (s1 phi + o1) + o0
-    psign = (m0[4][:, :, None] * m1[4][:, None, :]).reshape(flat.shape)
-    poff = (m0[4][:, :, None] * m1[5][:, None, :] + m0[5][:, :, None]).reshape(flat.shape)
-    return flat, w.reshape(flat.shape), qsign, e0sign, e1sign, psign, poff
+    psign = (m0[4][:, :, None] * m1[4][:, None, :]).reshape(shape)
+    poff = (m0[4][:, :, None] * m1[5][:, None, :] + m0[5][:, :, None]).reshape(shape)
+    return flat, w.reshape(shape), wr.reshape(shape), qsign, e0sign, e1sign, psign, poff
 
 
 def _deposit_core(points, values, h, layout, widths, kernel):
     """Mesh density (n0, n1 + 1): values (M,) spread with the kernel weights, per unit volume
     (2 pi r d0 d1 in axisym, d0 d1 in 2d)."""
-    flat, w, qs, *_ = _stencil(points, layout, widths, h, kernel, bilinear=False)
+    flat, w, _, qs, *_ = _stencil(points, layout, widths, h, kernel, bilinear=False)
     n = layout.shape[0] * layout.shape[1]
     amt = (values[:, None] * w * qs).reshape(-1)
     cells = jnp.zeros((n,), amt.dtype).at[flat.reshape(-1)].add(amt).reshape(layout.shape)
@@ -323,20 +378,18 @@ def _gather(values_flat, flat, w, sign, offset=None):
 # ------------------------------------------------------------------------------------------------
 # jitted pipelines
 # ------------------------------------------------------------------------------------------------
-def _pipeline(positions, charges, h, targets, target_h, *, layout, kernel, widths, twidths, kind, bilinear):
+def _pipeline(positions, charges, h, targets, target_h, *, layout, kernel, widths, twidths, bilinear):
+    """(phi (M,), E (M, 2)) at the targets: both from one compiled pipeline (one compile per
+    mesh and stencil, whichever the caller needs)."""
     rho = _deposit_core(positions, charges, h, layout, widths, kernel)
     phi = _solve(rho / EPS0, 0.0, layout)
-    st = _stencil(targets, layout, twidths, target_h, kernel, bilinear)
-    flat, w, _, e0s, e1s, ps, po = st
-    if kind == "potential":
-        return _gather(phi.reshape(-1), flat, w, ps, po)
+    flat, w, wr, _, e0s, e1s, ps, po = _stencil(targets, layout, twidths, target_h, kernel, bilinear)
     e0, e1 = _gradient(phi, layout)
-    return jnp.stack([_gather(e0.reshape(-1), flat, w, e0s), _gather(e1.reshape(-1), flat, w, e1s)], axis=1)
+    e = jnp.stack([_gather(e0.reshape(-1), flat, wr, e0s), _gather(e1.reshape(-1), flat, w, e1s)], axis=1)
+    return _gather(phi.reshape(-1), flat, w, ps, po), e
 
 
-_pipeline_jit = jax.jit(
-    _pipeline, static_argnames=("layout", "kernel", "widths", "twidths", "kind", "bilinear")
-)
+_pipeline_jit = jax.jit(_pipeline, static_argnames=("layout", "kernel", "widths", "twidths", "bilinear"))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -427,7 +480,7 @@ def electric_field(positions, charges, *, boundary: Boundary, mesh, kernel: str 
     pos = jnp.asarray(positions, dt)
     hh = jnp.asarray(h, dt)
     return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
-                         widths=widths, twidths=widths, kind="field", bilinear=False)
+                         widths=widths, twidths=widths, bilinear=False)[1]
 
 
 def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
@@ -440,7 +493,7 @@ def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: 
     pos = jnp.asarray(positions, dt)
     hh = jnp.asarray(h, dt)
     return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
-                         widths=widths, twidths=widths, kind="potential", bilinear=False)
+                         widths=widths, twidths=widths, bilinear=False)[0]
 
 
 def _targets_args(targets, positions, layout, kname, h, target_h, h_max):
@@ -473,7 +526,7 @@ def field_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: s
     t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
     dt = _dtype(positions)
     return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(_masked(charges, mask), dt), jnp.asarray(h, dt), t,
-                         th, layout=layout, kernel=kname, widths=widths, twidths=tw, kind="field", bilinear=bil)
+                         th, layout=layout, kernel=kname, widths=widths, twidths=tw, bilinear=bil)[1]
 
 
 def potential_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
@@ -484,7 +537,7 @@ def potential_at(targets, positions, charges, *, boundary: Boundary, mesh, kerne
     t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
     dt = _dtype(positions)
     return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(_masked(charges, mask), dt), jnp.asarray(h, dt), t,
-                         th, layout=layout, kernel=kname, widths=widths, twidths=tw, kind="potential", bilinear=bil)
+                         th, layout=layout, kernel=kname, widths=widths, twidths=tw, bilinear=bil)[0]
 
 
 def _check_geometry_arg(geometry, boundary):
@@ -555,7 +608,7 @@ def interpolate(values, points, *, boundary: Boundary, mesh, kind: str = "scalar
         hv = _concrete(h)
         hm = float(np.max(hv)) if hv is not None else float(h_max)
         widths, bil, hh = stencil_width(layout, get_kernel(kernel).support * hm), False, jnp.asarray(h, pts.dtype)
-    flat, w, qs, _, _, ps, po = _stencil(pts, layout, widths, hh, kernel, bil)
+    flat, w, _, qs, _, _, ps, po = _stencil(pts, layout, widths, hh, kernel, bil)
     v = jnp.asarray(values).reshape(-1)
     if kind == "potential":
         return _gather(v, flat, w, ps, po)

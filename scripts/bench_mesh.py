@@ -1,0 +1,151 @@
+"""Benchmark of the particle-mesh field (jaxspark.field.mesh) -> docs/benchmarks/mesh.json.
+
+Axisymmetric box (Dirichlet planes in z, Neumann wall at R), N particles in a streamer-like
+column, cubic kernel with h = h_over_spacing x the larger mesh spacing. Measures, jit-compiled
+(compile time recorded separately), median of --repeats runs after a warm-up:
+- deposit, solve (DST + tridiagonal), interpolate (gradient + gather), and the whole
+  electric_field pipeline;
+- the gradient of a scalar of the field w.r.t. positions and charges, and its ratio to forward.
+float32 and float64. Timings on a shared 2-core machine are noisy: the load average is recorded.
+Standalone (scripts/_bench.py was not on main when this was written).
+Run: python scripts/bench_mesh.py [--n 100000] [--mesh 512 512] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "docs" / "benchmarks" / "mesh.json"
+
+
+def _machine():
+    import jax
+
+    cpu = "unknown"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu_count": os.cpu_count(),
+        "cpu": cpu,
+        "platform": platform.platform(),
+        "jax": jax.__version__,
+        "jax_backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "load_average_start": os.getloadavg(),
+        "note": "shared machine: other jobs ran beside this one; medians after compile",
+    }
+
+
+def _time(fn, repeats):
+    import jax
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "first_call_s": first, "runs_s": ts}
+
+
+def run(n, mesh, repeats, dtype_name, h_over):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxspark.field import Boundary
+    from jaxspark.field import mesh as fm
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    gap, radius = 1e-2, 1e-2
+    b = Boundary("axisym", ((0.0, radius), (0.0, gap)), {"r_max": "neumann", "z_min": 0.0, "z_max": 1e4})
+    layout = fm.MeshLayout(b, tuple(mesh))
+    h = h_over * max(layout.spacing)
+    rng = np.random.default_rng(0)
+    pos = np.stack([np.abs(rng.normal(0, 0.1 * radius, n)), rng.uniform(0.2 * gap, 0.8 * gap, n)], axis=1)
+    pos[:, 0] = np.minimum(pos[:, 0], 0.9 * radius)
+    q = rng.normal(0, 1e-15, n)
+    pos_j, q_j = jnp.asarray(pos, dtype), jnp.asarray(q, dtype)
+    hh = jnp.asarray(h, dtype)
+    kw = dict(boundary=b, mesh=tuple(mesh), kernel="cubic", h=h)
+    _, kname, widths = fm._check_mesh_args(pos, q, b, tuple(mesh), "cubic", h, None, None)
+
+    dep = jax.jit(lambda p, c: fm._deposit_core(p, c, hh, layout, widths, kname))
+    rho = dep(pos_j, q_j)
+    solve = jax.jit(lambda r: fm._solve(r / 8.854e-12, 0.0, layout))
+    phi = solve(rho)
+
+    def interp(p, ph):
+        flat, w, wr, _, e0s, e1s, _, _ = fm._stencil(p, layout, widths, hh, kname, False)
+        e0, e1 = fm._gradient(ph, layout)
+        return jnp.stack([fm._gather(e0.reshape(-1), flat, wr, e0s), fm._gather(e1.reshape(-1), flat, w, e1s)], 1)
+
+    itp = jax.jit(interp)
+    full = jax.jit(lambda p, c: fm._pipeline(p, c, hh, p, hh, layout=layout, kernel=kname, widths=widths,
+                                             twidths=widths, bilinear=False)[1])
+    v = jnp.asarray(rng.normal(size=(n, 2)), dtype)
+    grad = jax.jit(jax.grad(lambda p, c: jnp.sum(full(p, c) * v), argnums=(0, 1)))
+
+    t_compile = {}
+    for name, f, args in (("deposit", dep, (pos_j, q_j)), ("solve", solve, (rho,)), ("interpolate", itp, (pos_j, phi)),
+                          ("field", full, (pos_j, q_j)), ("grad", grad, (pos_j, q_j))):
+        t0 = time.perf_counter()
+        jax.jit(f).lower(*args).compile()
+        t_compile[name] = time.perf_counter() - t0
+    out = {
+        "n_particles": n, "mesh": list(mesh), "dtype": dtype_name, "h_over_spacing": h_over,
+        "stencil": list(widths), "ring_quadrature_points": fm.RING_QUADRATURE,
+        "deposit": _time(lambda: dep(pos_j, q_j), repeats),
+        "solve": _time(lambda: solve(rho), repeats),
+        "interpolate": _time(lambda: itp(pos_j, phi), repeats),
+        "field": _time(lambda: full(pos_j, q_j), repeats),
+        "grad": _time(lambda: grad(pos_j, q_j), repeats),
+        "compile_s": t_compile,
+    }
+    out["grad_over_forward"] = out["grad"]["median_s"] / out["field"]["median_s"]
+    # the public entry point, for the record (validation + dispatch overhead included)
+    out["public_electric_field"] = _time(lambda: fm.electric_field(pos_j, q_j, **kw), repeats)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=100_000)
+    ap.add_argument("--mesh", type=int, nargs=2, default=(512, 512))
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--h-over-spacing", type=float, default=1.0)
+    ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    rows = [run(args.n, args.mesh, args.repeats, d, args.h_over_spacing) for d in args.dtypes]
+    res = {"machine": _machine(), "goal": {"field_s": 0.1, "grad_over_forward": 3.0}, "rows": rows}
+    res["machine"]["load_average_end"] = os.getloadavg()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=1) + "\n")
+    for r in rows:
+        print(f"{r['dtype']}: field {r['field']['median_s']:.3f} s (deposit {r['deposit']['median_s']:.3f}, solve "
+              f"{r['solve']['median_s']:.3f}, interpolate {r['interpolate']['median_s']:.3f}); grad "
+              f"{r['grad']['median_s']:.3f} s = {r['grad_over_forward']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
