@@ -48,6 +48,7 @@ def _machine():
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "load_average_start": os.getloadavg(),
         "note": "shared machine: other jobs ran beside this one; medians after compile",
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 
