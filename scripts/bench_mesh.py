@@ -99,7 +99,7 @@ def run(n, mesh, repeats, dtype_name, h_over):
 
     itp = jax.jit(interp)
     full = jax.jit(lambda p, c: fm._pipeline(p, c, hh, p, hh, layout=layout, kernel=kname, widths=widths,
-                                             twidths=widths, bilinear=False)[1])
+                                             twidths=widths, bilinear=False, same=True)[1])
     v = jnp.asarray(rng.normal(size=(n, 2)), dtype)
     grad = jax.jit(jax.grad(lambda p, c: jnp.sum(full(p, c) * v), argnums=(0, 1)))
 

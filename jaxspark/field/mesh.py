@@ -255,7 +255,7 @@ def stencil_width(layout: MeshLayout, support_radius: float) -> tuple:
     return tuple(2 * int(math.ceil(support_radius / d - 1e-12)) for d in layout.spacing)
 
 
-RING_QUADRATURE = 8  # Gauss-Legendre points of the azimuthal ring average
+RING_QUADRATURE = 6  # Gauss-Legendre points of the azimuthal ring average (K within ~3e-4)
 
 
 def ring_kernel(kernel, r, dz, a, h, n_quad: int = RING_QUADRATURE):
@@ -326,9 +326,10 @@ def _stencil(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
         rpos = jnp.maximum(r, 0.0)
         kk, kc = ring_kernel(kernel, rpos, dz, a, hh)
         keep = (r > 0).astype(dtype)
-        norm = jnp.sum(kk * rpos * keep, axis=(1, 2), keepdims=True)
-        w = kk * rpos * keep / norm
-        wr = kc * rpos * keep / norm
+        # materialise the quadrature once (XLA would otherwise re-fuse it into every consumer)
+        kk, kc = jax.lax.optimization_barrier((kk * rpos * keep, kc * rpos * keep))
+        inv = 1.0 / jnp.sum(kk, axis=(1, 2), keepdims=True)
+        w, wr = jax.lax.optimization_barrier((kk * inv, kc * inv))
     else:
         k = get_kernel(kernel)
         dx0 = (s0 * d0)[:, :, None]
@@ -337,8 +338,8 @@ def _stencil(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
         rho2 = (dx0 * dx0 + dx1 * dx1) / (hh * hh)
         qd = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1.0))
         qd = jnp.where(rho2 > 0, qd, 0.0)
-        fk = k.f(qd, 2)
-        w = fk / jnp.sum(fk, axis=(1, 2), keepdims=True)
+        fk = jax.lax.optimization_barrier(k.f(qd, 2))
+        w = jax.lax.optimization_barrier(fk / jnp.sum(fk, axis=(1, 2), keepdims=True))
         wr = w
     side0 = layout.boundary.axis_sides(0)
     side1 = layout.boundary.axis_sides(1)
@@ -355,10 +356,11 @@ def _stencil(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
     return flat, w.reshape(shape), wr.reshape(shape), qsign, e0sign, e1sign, psign, poff
 
 
-def _deposit_core(points, values, h, layout, widths, kernel):
+def _deposit_core(points, values, h, layout, widths, kernel, stencil=None):
     """Mesh density (n0, n1 + 1): values (M,) spread with the kernel weights, per unit volume
-    (2 pi r d0 d1 in axisym, d0 d1 in 2d)."""
-    flat, w, _, qs, *_ = _stencil(points, layout, widths, h, kernel, bilinear=False)
+    (2 pi r d0 d1 in axisym, d0 d1 in 2d). ``stencil``: a precomputed ``_stencil`` of points."""
+    st = _stencil(points, layout, widths, h, kernel, bilinear=False) if stencil is None else stencil
+    flat, w, _, qs = st[:4]
     n = layout.shape[0] * layout.shape[1]
     amt = (values[:, None] * w * qs).reshape(-1)
     cells = jnp.zeros((n,), amt.dtype).at[flat.reshape(-1)].add(amt).reshape(layout.shape)
@@ -378,18 +380,25 @@ def _gather(values_flat, flat, w, sign, offset=None):
 # ------------------------------------------------------------------------------------------------
 # jitted pipelines
 # ------------------------------------------------------------------------------------------------
-def _pipeline(positions, charges, h, targets, target_h, *, layout, kernel, widths, twidths, bilinear):
+def _pipeline(positions, charges, h, targets, target_h, *, layout, kernel, widths, twidths, bilinear,
+              same=False):
     """(phi (M,), E (M, 2)) at the targets: both from one compiled pipeline (one compile per
-    mesh and stencil, whichever the caller needs)."""
-    rho = _deposit_core(positions, charges, h, layout, widths, kernel)
+    mesh and stencil, whichever the caller needs). same: the targets are the particles (one
+    stencil for deposit and interpolation)."""
+    sp = _stencil(positions, layout, widths, h, kernel, bilinear=False)
+    rho = _deposit_core(positions, charges, h, layout, widths, kernel, stencil=sp)
     phi = _solve(rho / EPS0, 0.0, layout)
-    flat, w, wr, _, e0s, e1s, ps, po = _stencil(targets, layout, twidths, target_h, kernel, bilinear)
+    st = sp if same else _stencil(targets, layout, twidths, target_h, kernel, bilinear)
+    flat, w, wr, _, e0s, e1s, ps, po = st
     e0, e1 = _gradient(phi, layout)
-    e = jnp.stack([_gather(e0.reshape(-1), flat, wr, e0s), _gather(e1.reshape(-1), flat, w, e1s)], axis=1)
-    return _gather(phi.reshape(-1), flat, w, ps, po), e
+    table = jnp.stack([phi.reshape(-1), e0.reshape(-1), e1.reshape(-1)], axis=1)
+    v = table[flat]  # one gather of (phi, E0, E1) rows, (M, w0 w1, 3)
+    pot = jnp.sum(w * (ps * v[..., 0] + po), axis=1)
+    e = jnp.stack([jnp.sum(wr * e0s * v[..., 1], axis=1), jnp.sum(w * e1s * v[..., 2], axis=1)], axis=1)
+    return pot, e
 
 
-_pipeline_jit = jax.jit(_pipeline, static_argnames=("layout", "kernel", "widths", "twidths", "bilinear"))
+_pipeline_jit = jax.jit(_pipeline, static_argnames=("layout", "kernel", "widths", "twidths", "bilinear", "same"))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -480,7 +489,7 @@ def electric_field(positions, charges, *, boundary: Boundary, mesh, kernel: str 
     pos = jnp.asarray(positions, dt)
     hh = jnp.asarray(h, dt)
     return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
-                         widths=widths, twidths=widths, bilinear=False)[1]
+                         widths=widths, twidths=widths, bilinear=False, same=True)[1]
 
 
 def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
@@ -493,7 +502,7 @@ def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: 
     pos = jnp.asarray(positions, dt)
     hh = jnp.asarray(h, dt)
     return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
-                         widths=widths, twidths=widths, bilinear=False)[0]
+                         widths=widths, twidths=widths, bilinear=False, same=True)[0]
 
 
 def _targets_args(targets, positions, layout, kname, h, target_h, h_max):
