@@ -3,8 +3,8 @@
 Axisymmetric box (Dirichlet planes in z, Neumann wall at R), N particles in a streamer-like
 column, cubic kernel with h = h_over_spacing x the larger mesh spacing. Measures, jit-compiled
 (compile time recorded separately), median of --repeats runs after a warm-up:
-- deposit, solve (DST + tridiagonal), interpolate (gradient + gather), and the whole
-  electric_field pipeline;
+- deposit (stencil + scatter), solve (DST + tridiagonal), interpolate (stencil + gradient +
+  gather), and the whole electric_field pipeline (one stencil shared by deposit and gather);
 - the gradient of a scalar of the field w.r.t. positions and charges, and its ratio to forward.
 float32 and float64. Timings on a shared 2-core machine are noisy: the load average is recorded.
 Standalone (scripts/_bench.py was not on main when this was written).
@@ -92,10 +92,11 @@ def run(n, mesh, repeats, dtype_name, h_over):
     solve = jax.jit(lambda r: fm._solve(r / 8.854e-12, 0.0, layout))
     phi = solve(rho)
 
-    def interp(p, ph):
+    def interp(p, ph):  # the pipeline's interpolation: stencil, -grad phi, one gather of (phi, E0, E1)
         flat, w, wr, _, e0s, e1s, _, _ = fm._stencil(p, layout, widths, hh, kname, False)
         e0, e1 = fm._gradient(ph, layout)
-        return jnp.stack([fm._gather(e0.reshape(-1), flat, wr, e0s), fm._gather(e1.reshape(-1), flat, w, e1s)], 1)
+        v = jnp.stack([e0.reshape(-1), e1.reshape(-1)], axis=1)[flat]
+        return jnp.stack([jnp.sum(wr * e0s * v[..., 0], 1), jnp.sum(w * e1s * v[..., 1], 1)], 1)
 
     itp = jax.jit(interp)
     full = jax.jit(lambda p, c: fm._pipeline(p, c, hh, p, hh, layout=layout, kernel=kname, widths=widths,
@@ -131,15 +132,17 @@ def main():
     ap.add_argument("--mesh", type=int, nargs=2, default=(512, 512))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--h-over-spacing", type=float, default=1.0)
-    ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    ap.add_argument("--dtypes", nargs="+", default=["float32"])
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    x64 = "float64" in args.dtypes  # float32-only runs keep JAX's default 32-bit mode (faster index math)
+    jax.config.update("jax_enable_x64", x64)
     rows = [run(args.n, args.mesh, args.repeats, d, args.h_over_spacing) for d in args.dtypes]
     res = {"machine": _machine(), "goal": {"field_s": 0.1, "grad_over_forward": 3.0}, "rows": rows}
     res["machine"]["load_average_end"] = os.getloadavg()
+    res["machine"]["jax_enable_x64"] = x64
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     for r in rows:
