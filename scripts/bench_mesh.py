@@ -139,8 +139,9 @@ def main():
 
     x64 = "float64" in args.dtypes  # float32-only runs keep JAX's default 32-bit mode (faster index math)
     jax.config.update("jax_enable_x64", x64)
+    machine = _machine()
     rows = [run(args.n, args.mesh, args.repeats, d, args.h_over_spacing) for d in args.dtypes]
-    res = {"machine": _machine(), "goal": {"field_s": 0.1, "grad_over_forward": 3.0}, "rows": rows}
+    res = {"machine": machine, "goal": {"field_s": 0.1, "grad_over_forward": 3.0}, "rows": rows}
     res["machine"]["load_average_end"] = os.getloadavg()
     res["machine"]["jax_enable_x64"] = x64
     args.out.parent.mkdir(parents=True, exist_ok=True)
