@@ -10,7 +10,7 @@
     jaxspark calibrate CONFIG.toml                    (fit rates to data; see examples/)
 
 Exit codes: 0 done; 1 a run-time failure (with traceback: a bug); 2 bad input (one line on
-stderr, no traceback) or a capability that is not available yet; 128 + signal number when a run
+stderr, no traceback); 128 + signal number when a run
 was interrupted (Ctrl-C: 130, SIGTERM: 143) after writing its last frame and checkpoint.
 
 The run driver protocol this command uses (``jaxspark.run``):
@@ -18,10 +18,9 @@ The run driver protocol this command uses (``jaxspark.run``):
 yields chunk objects with attributes ``state`` (State at the chunk's end), ``observables``
 ({name: (T,) series} including ``step`` and ``time``, may be empty), ``dt`` (s, optional),
 ``done`` (bool), ``stop_reason`` (str or None) and ``carry`` (what resume needs besides the
-state, a pytree; optional). A fresh run yields the initial state first (frame 0); with
+state, a pytree; optional). The command writes the initial state first (frame 0); with
 ``state=`` (resume) the given state is not yielded again. Each chunk becomes one H5MD frame.
-Without ``iterate`` the command falls back to one call of
-``jaxspark.simulate(scene, params, t_end=, n_steps=)`` and writes its final state.
+The scene's own stop criteria go in as ``stop=scene.make_stop()`` (when it has any).
 A ``FloatingPointError`` raised by the driver (the NaN / Inf guard) ends the run with exit
 code 1 and its one-line message, the last good frame and checkpoint kept.
 """
@@ -52,10 +51,6 @@ PROG = "jaxspark"
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_USAGE = 2
-
-
-class NotAvailable(ConfigError):
-    """A capability another module has not provided yet (exit code 2)."""
 
 
 class _Interrupted(Exception):
@@ -163,41 +158,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # =============================================================================================
-# optional modules written by other helpers
+# the scene registry (looked up in sys.modules at call time: tests install stand-ins)
 # =============================================================================================
 
-def _optional(module: str):
-    """Import ``module`` if it exists; None if it (not one of its imports) is missing."""
-    try:
-        return importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        if exc.name and (module == exc.name or module.startswith(exc.name + ".")):
-            return None
-        raise
+def _scenes():
+    return importlib.import_module("jaxspark.scenes")
 
 
 def scene_names() -> list[str]:
-    """Registered scene names (empty if jaxspark.scenes does not provide names() yet)."""
-    mod = _optional("jaxspark.scenes")
-    fn = getattr(mod, "names", None) if mod is not None else None
-    return sorted(fn()) if fn is not None else []
-
-
-def _scene_defaults(name: str) -> Optional[dict[str, Any]]:
-    """The scene's override keys -> defaults, if jaxspark.scenes exposes them."""
-    mod = _optional("jaxspark.scenes")
-    for attr in ("defaults", "parameters", "overrides"):
-        fn = getattr(mod, attr, None) if mod is not None else None
-        if callable(fn):
-            out = fn(name)
-            return dict(out) if out is not None else None
-    return None
-
-
-def _get(obj: Any, name: str, default: Any = None) -> Any:
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
+    """Registered scene names (jaxspark.scenes.names())."""
+    return sorted(_scenes().names())
 
 
 # =============================================================================================
@@ -236,9 +206,6 @@ def resolve_spec(arg: Optional[str], args: argparse.Namespace,
     name = spec["scene"]
     where = arg if (base is None and arg is not None and _looks_like_file(arg)) else ""
     if name not in known:
-        if not known:
-            raise NotAvailable(f"unknown scene {name!r}: no scenes are registered yet "
-                               "(jaxspark.scenes.names() is not available)")
         check_choice("scene", name, known, where=where)
     overrides: dict[str, Any] = {}
     run: dict[str, Any] = {}
@@ -261,9 +228,8 @@ def resolve_spec(arg: Optional[str], args: argparse.Namespace,
         if k not in RUN_KEYS:
             raise ConfigError(f"--set run.{k}: unknown run setting{_hint(k, RUN_KEYS)} "
                               f"(allowed: {', '.join(RUN_KEYS)})")
-    defaults = _scene_defaults(name)
     return validate_scene_spec(merged, where=where or "scene", known_scenes=known,
-                               defaults=defaults)
+                               defaults=dict(_scenes().defaults(name)))
 
 
 def _hint(key: str, allowed) -> str:
@@ -273,20 +239,10 @@ def _hint(key: str, allowed) -> str:
 
 def build_scene(spec: dict[str, Any]):
     """jaxspark.scenes.get(name, **overrides) with its bad-input errors as ConfigError."""
-    mod = _optional("jaxspark.scenes")
-    get = getattr(mod, "get", None) if mod is not None else None
-    if get is None:
-        raise NotAvailable("jaxspark.scenes.get is not available yet")
     name = spec["scene"]
     try:
-        return get(name, **spec["overrides"])
+        return _scenes().get(name, **spec["overrides"])
     except ConfigError:
-        raise
-    except TypeError as exc:
-        msg = str(exc)
-        if "unexpected keyword argument" in msg:
-            bad = msg.split("unexpected keyword argument")[-1].strip(" '\"")
-            raise ConfigError(f"scene {name!r}: unknown key {bad!r}") from None
         raise
     except ValueError as exc:  # the project's bad-input error
         raise ConfigError(f"scene {name!r}: {exc}") from None
@@ -294,124 +250,37 @@ def build_scene(spec: dict[str, Any]):
 
 def _resolved_toml(spec: dict[str, Any], scene: Any) -> str:
     """The scene file that reproduces this run: scene, run, overrides, and (for reading only)
-    the fully resolved scene under [resolved] when the Scene has to_dict()."""
+    the fully resolved scene (``scene.to_dict()``) under [resolved]."""
     from .toml_scene import dump_toml
 
-    out = dict(spec)
-    to_dict = getattr(scene, "to_dict", None)
-    if callable(to_dict):
-        try:
-            resolved = to_dict()
-            dump_toml({"resolved": resolved})  # must be writable as TOML
-            out["resolved"] = resolved
-        except (ValueError, TypeError):
-            pass
-    return dump_toml(out)
+    return dump_toml(dict(spec, resolved=scene.to_dict()))
 
 
-def _scene_meta(scene: Any, state) -> dict[str, Any]:
-    """Geometry, species names, charge numbers and box edges of a scene, as far as it says."""
-    from .geometry import GEOMETRIES
-
-    geometry = _get(scene, "geometry")
-    if geometry not in GEOMETRIES:
-        d = int(state.positions.shape[1])
-        geometry = "3d" if d == 3 else "axisym"
-    species = _get(scene, "species")
-    names = _get(scene, "species_names")
-    charges = _get(scene, "charge_numbers")
-    if species is not None and not isinstance(species, str):
-        try:
-            species = list(species)
-            if names is None:
-                names = [str(_get(s, "name", s)) for s in species]
-            if charges is None and all(_get(s, "charge_number") is not None for s in species):
-                charges = [float(_get(s, "charge_number")) for s in species]
-        except TypeError:
-            pass
-    domain = _get(scene, "domain")
-    try:
-        domain = None if domain is None else [[float(lo), float(hi)] for lo, hi in domain]
-    except (TypeError, ValueError):
-        domain = None
-    return {"geometry": geometry, "species_names": tuple(names or ()),
-            "charge_numbers": None if charges is None else [float(c) for c in charges],
-            "domain": domain}
-
-
-def _observable_units(scene: Any) -> dict[str, str]:
-    """Units of the run driver's observables (jaxspark.run.OBSERVABLE_UNITS, scene's own)."""
-    out: dict[str, str] = {}
-    run_mod = _optional("jaxspark.run")
-    out.update(getattr(run_mod, "OBSERVABLE_UNITS", None) or {})
-    out.update(_get(scene, "observable_units") or {})
-    return out
+def _scene_meta(scene: Any) -> dict[str, Any]:
+    """Geometry, species names, charge numbers and box of a scene (H5MD writer arguments)."""
+    return {"geometry": scene.geometry, "species_names": tuple(scene.species_names),
+            "charge_numbers": [float(c) for c in scene.charge_numbers],
+            "domain": [[float(lo), float(hi)] for lo, hi in scene.domain]}
 
 
 # =============================================================================================
-# run driver adapter
+# run driver
 # =============================================================================================
 
-class _Chunk:
-    def __init__(self, state, observables=None, dt=None, done=False, stop_reason=None,
-                 carry=None):
-        self.state, self.observables, self.dt = state, observables or {}, dt
-        self.done, self.stop_reason, self.carry = done, stop_reason, carry
-
-
-def _simulate_fn():
-    import jaxspark
-
-    fn = getattr(jaxspark, "simulate", None)
-    if fn is None:
-        run_mod = _optional("jaxspark.run")
-        fn = getattr(run_mod, "simulate", None) if run_mod is not None else None
-    return fn
-
-
-def check_driver(resuming: bool = False) -> None:
-    """NotAvailable unless a run driver exists (iterate, or simulate for a fresh run)."""
-    run_mod = _optional("jaxspark.run")
-    if run_mod is not None and callable(getattr(run_mod, "iterate", None)):
-        return
-    if _simulate_fn() is None:
-        raise NotAvailable("jaxspark.simulate is not available yet (the step/run module "
-                           "has not landed); nothing was run")
-    if resuming:
-        raise NotAvailable("resume needs jaxspark.run.iterate(..., state=, carry=), "
-                           "which is not available yet")
-
-
-def iterate_chunks(scene, params, *, t_end, n_steps, chunk_steps, state=None, carry=None,
-                   resuming=False):
-    """Chunks from jaxspark.run.iterate, or one chunk from jaxspark.simulate.
+def iterate_chunks(scene, params, *, t_end, n_steps, chunk_steps, state=None, carry=None):
+    """Chunks from jaxspark.run.iterate, with the scene's own stop criteria.
 
     ``n_steps`` counts from ``state`` (the steps still to take)."""
-    run_mod = _optional("jaxspark.run")
-    it = getattr(run_mod, "iterate", None) if run_mod is not None else None
-    if it is not None:
-        kwargs: dict[str, Any] = {"t_end": t_end, "n_steps": n_steps}
-        if chunk_steps is not None:
-            kwargs["chunk_steps"] = chunk_steps
-        if state is not None:
-            kwargs["state"] = state
-            kwargs["carry"] = carry
-        make_stop = getattr(getattr(scene, "initial", None), "make_stop", None)
-        if callable(make_stop):  # the scene's own stop criterion (leader tip: steady state)
-            kwargs["stop"] = make_stop()
-        yield from it(scene, params, **kwargs)
-        return
-    simulate = _simulate_fn()
-    if simulate is None:
-        raise NotAvailable("jaxspark.simulate is not available yet (the step/run module "
-                           "has not landed); nothing was run")
-    if resuming:
-        raise NotAvailable("resume needs jaxspark.run.iterate(..., state=, carry=), "
-                           "which is not available yet")
-    res = simulate(scene, params, t_end=t_end, n_steps=n_steps)
-    yield _Chunk(state=_get(res, "state"), observables=_get(res, "observables") or {},
-                 dt=_get(res, "dt"), done=True, stop_reason=_get(res, "stop_reason"),
-                 carry=None)
+    kwargs: dict[str, Any] = {"t_end": t_end, "n_steps": n_steps}
+    if chunk_steps is not None:
+        kwargs["chunk_steps"] = chunk_steps
+    if state is not None:
+        kwargs["state"] = state
+        kwargs["carry"] = carry
+    stop = scene.make_stop()
+    if stop is not None:  # e.g. the leader tip's steady state
+        kwargs["stop"] = stop
+    yield from importlib.import_module("jaxspark.run").iterate(scene, params, **kwargs)
 
 
 def _to_host_series(obs: Any) -> dict[str, Any]:
@@ -526,22 +395,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", spec["run"]["precision"] == "float64")
     try:
         check_writable_path("checkpoint", jio.checkpoint_path(out))
-        check_driver(resuming=resume_info is not None)
         scene = build_scene(spec)
-        params_fn = getattr(scene, "default_params", None)
-        params = params_fn() if callable(params_fn) else None
-        state0 = carry0 = None
+        params = scene.default_params()
         if resume_info is not None:
             state0, carry0 = resume_info.checkpoint.state, resume_info.checkpoint.extra
             scene_toml = resume_info.scene_toml
         else:
             scene_toml = _resolved_toml(spec, scene)
-            init = getattr(scene, "initial_state", None)
-            if callable(init):
-                try:
-                    state0 = init()
-                except ValueError as exc:
-                    raise ConfigError(f"scene {spec['scene']!r}: {exc}") from None
+            carry0 = None
+            try:
+                state0 = scene.initial_state()
+            except ValueError as exc:
+                raise ConfigError(f"scene {spec['scene']!r}: {exc}") from None
     except BaseException:
         if writer is not None:
             writer.close()
@@ -553,9 +418,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     frame_every = run_cfg.get("frame_every")
     ckpt_every = run_cfg.get("checkpoint_every")
     if t_end is None and n_steps is None:
-        t_end = _get(scene, "t_end")
-    step0 = int(state0.step) if state0 is not None else 0
-    t0 = float(state0.time) if state0 is not None else 0.0
+        t_end = scene.t_end
+    step0 = int(state0.step)
+    t0 = float(state0.time)
     if resume_info is not None:
         done_before = bool(writer.run_info.get("completed", False))
         if done_before or (n_steps is not None and step0 >= n_steps) or (
@@ -564,7 +429,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"{PROG}: {out} is already complete (t = {t0:.4g} s, step {step0}); "
                   "nothing to resume", file=sys.stderr)
             return EXIT_OK
-    units = _observable_units(scene)
+    units = dict(importlib.import_module("jaxspark.run").OBSERVABLE_UNITS)
 
     progress = _Progress(t_end=t_end, n_steps=n_steps, disable=args.no_progress,
                          t0=t0, step0=step0)
@@ -572,54 +437,50 @@ def cmd_run(args: argparse.Namespace) -> int:
     prev_wall = 0.0
     if resume_info is not None:
         prev_wall = float(resume_info.checkpoint.meta.get("wall_time_s", 0.0))
-    last = None
+    last_state = last_carry = None  # the last frame written and its carry
     last_ckpt_step: Optional[int] = step0 if resume_info is not None else None
     stop_reason = None
     interrupted: Optional[int] = None
     failure: Optional[Exception] = None
     old_handlers = _install_signal_handlers()
 
-    def checkpoint(chunk) -> None:
+    def checkpoint(state, carry) -> None:
         nonlocal last_ckpt_step
         meta = {"scene_toml": scene_toml, "h5md": os.path.basename(out),
                 "wall_time_s": prev_wall + time.perf_counter() - wall0}
-        jio.save_checkpoint(jio.checkpoint_path(out), chunk.state, _get(chunk, "carry"),
-                            meta=meta)
-        last_ckpt_step = int(chunk.state.step)
+        jio.save_checkpoint(jio.checkpoint_path(out), state, carry, meta=meta)
+        last_ckpt_step = int(state.step)
 
-    def write(chunk) -> None:
+    def write(state, observables) -> None:
         nonlocal writer
-        st = _get(chunk, "state")
         if writer is None:
-            writer = jio.H5MDWriter(out, n_particles=int(st.positions.shape[0]),
+            writer = jio.H5MDWriter(out, n_particles=int(state.positions.shape[0]),
                                     scene_toml=scene_toml, observable_units=units,
-                                    **_scene_meta(scene, st))
-        obs = _to_host_series(_get(chunk, "observables"))
+                                    **_scene_meta(scene))
+        obs = _to_host_series(observables)
         if obs:
             writer.append_observable_series(obs, flush=False)
-        writer.append(st, extra=_get(chunk, "particle_data"))
+        writer.append(state)
 
     try:
         try:
-            if resume_info is None and state0 is not None:
-                first = _Chunk(state=state0)  # frame 0: the initial state
-                write(first)
-                last = first
-                checkpoint(first)
+            if resume_info is None:  # frame 0: the initial state
+                write(state0, None)
+                last_state = state0
+                checkpoint(state0, None)
             remaining = None if n_steps is None else n_steps - step0
             chunks = iterate_chunks(scene, params, t_end=t_end, n_steps=remaining,
-                                    chunk_steps=frame_every, state=state0, carry=carry0,
-                                    resuming=resume_info is not None)
+                                    chunk_steps=frame_every, state=state0, carry=carry0)
             for chunk in chunks:
-                write(chunk)
-                last = chunk
+                write(chunk.state, chunk.observables)
+                last_state, last_carry = chunk.state, chunk.carry
                 step = int(chunk.state.step)
-                progress.update(float(chunk.state.time), step, _get(chunk, "dt"))
+                progress.update(float(chunk.state.time), step, chunk.dt)
                 if ckpt_every is None or last_ckpt_step is None or (
                         ckpt_every > 0 and step - last_ckpt_step >= ckpt_every):
-                    checkpoint(chunk)
-                if _get(chunk, "done", False):
-                    stop_reason = _get(chunk, "stop_reason")
+                    checkpoint(chunk.state, chunk.carry)
+                if chunk.done:
+                    stop_reason = chunk.stop_reason
                     break
         except (_Interrupted, KeyboardInterrupt) as exc:
             interrupted = exc.signum if isinstance(exc, _Interrupted) else int(signal.SIGINT)
@@ -630,15 +491,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         # it and record why the run ended (a second Ctrl-C does not cut this short)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if last is not None and int(last.state.step) != last_ckpt_step:
-            checkpoint(last)
+        if last_state is not None and int(last_state.step) != last_ckpt_step:
+            checkpoint(last_state, last_carry)
         if writer is not None:
             if interrupted is not None:
                 stop_reason = f"interrupted ({signal.Signals(interrupted).name})"
             writer.set_run_info(stop_reason=stop_reason or "unknown",
                                 wall_time_s=prev_wall + time.perf_counter() - wall0,
                                 completed=interrupted is None and failure is None,
-                                final_step=int(last.state.step) if last is not None else step0)
+                                final_step=int(last_state.step) if last_state is not None
+                                else step0)
     finally:
         progress.close()
         if writer is not None:
@@ -646,20 +508,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         _restore_signal_handlers(old_handlers)
 
     if failure is not None:
-        if last is not None:
-            print(f"{PROG}: the run stopped at t = {float(last.state.time):.4g} s, step "
-                  f"{int(last.state.step)} (last good frame and checkpoint in {out})",
+        if last_state is not None:
+            print(f"{PROG}: the run stopped at t = {float(last_state.time):.4g} s, step "
+                  f"{int(last_state.step)} (last good frame and checkpoint in {out})",
                   file=sys.stderr)
         if isinstance(failure, (FloatingPointError, ConfigError)):
             # a NaN/Inf guard or a bad input found while running: one line, no traceback
             print(f"{PROG} run: error: {' '.join(str(failure).split())}", file=sys.stderr)
             return EXIT_USAGE if isinstance(failure, ConfigError) else EXIT_FAILURE
         raise failure
-    if last is None:
+    if last_state is None:
         print(f"{PROG}: no frame was produced", file=sys.stderr)
         return EXIT_FAILURE
-    st = last.state
-    where = f"t = {float(st.time):.4g} s, step {int(st.step)}"
+    where = f"t = {float(last_state.time):.4g} s, step {int(last_state.step)}"
     if interrupted is not None:
         print(f"{PROG}: interrupted at {where}; last frame and checkpoint written to {out}; "
               f"continue with: jaxspark run --resume {out}", file=sys.stderr)
@@ -676,17 +537,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_scenes(args: argparse.Namespace) -> int:  # noqa: ARG001
     names = scene_names()
     if not names:
-        print(f"{PROG}: no scenes are registered yet (jaxspark.scenes.names() is not "
-              "available)", file=sys.stderr)
+        print(f"{PROG}: no scenes are registered yet", file=sys.stderr)
         return EXIT_USAGE
-    mod = _optional("jaxspark.scenes")
-    describe = getattr(mod, "describe", None)
     for name in names:
         line = name
-        if callable(describe):
-            text = describe(name)
-            if text:
-                line = f"{name:<20s} {text.strip().splitlines()[0]}"
+        text = _scenes().describe(name)
+        if text:
+            line = f"{name:<20s} {text.strip().splitlines()[0]}"
         print(line)
     return EXIT_OK
 
@@ -828,19 +685,14 @@ def cmd_summary(args: argparse.Namespace) -> int:
         raise ConfigError(str(exc)) from None
     out = file_summary(traj)
     status = EXIT_OK
-    diag = _optional("jaxspark.diagnostics")
-    fn = getattr(diag, "summary", None) if diag is not None else None
-    if callable(fn):
-        try:
-            extra = fn(traj)
-            out.update(dict(extra or {}))
-        except Exception as exc:  # noqa: BLE001 - reported, not hidden
-            out["diagnostics_error"] = f"{type(exc).__name__}: {exc}"
-            print(f"{PROG}: diagnostics.summary failed: {type(exc).__name__}: {exc}",
-                  file=sys.stderr)
-            status = EXIT_FAILURE
-    else:
-        out["diagnostics"] = "not available (jaxspark.diagnostics.summary missing)"
+    diagnostics = importlib.import_module("jaxspark.diagnostics")
+    try:
+        out.update(dict(diagnostics.summary(traj) or {}))
+    except Exception as exc:  # noqa: BLE001 - reported, not hidden
+        out["diagnostics_error"] = f"{type(exc).__name__}: {exc}"
+        print(f"{PROG}: diagnostics.summary failed: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
+        status = EXIT_FAILURE
     print(json.dumps(_json_safe(out), sort_keys=False))
     return status
 
@@ -852,16 +704,6 @@ def cmd_plot(args: argparse.Namespace) -> int:
     out_dir = args.out
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ConfigError(f"--out: {out_dir!r} exists and is not a directory")
-    mod = _optional("jaxspark.plot")
-    fn = None
-    if mod is not None:
-        for name in ("plot_all", "make_figures", "plot_run"):
-            if callable(getattr(mod, name, None)):
-                fn = getattr(mod, name)
-                break
-    if fn is None:
-        raise NotAvailable("jaxspark.plot.plot_all(trajectory, out_dir) is not available "
-                           "yet; no figures written")
     try:
         traj = jio.read_h5md(path)
     except ValueError as exc:
@@ -873,7 +715,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if not os.access(out_dir, os.W_OK):
         raise ConfigError(f"--out: directory {out_dir!r} is not writable")
     try:
-        written = fn(traj, out_dir)
+        written = importlib.import_module("jaxspark.plot").plot_run(traj, out_dir)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     for p in written or []:

@@ -212,11 +212,22 @@ def _field_vectors(d: dict):
                                   h=None if d["kernel"] is None else jnp.asarray(d["h"]),
                                   mask=jnp.asarray(d["alive"])), dtype=float)
     if d["tip"] is not None and d["geometry"] == "axisym":
-        from .scenes.leader_tip import tip_unit_field
+        # the external point charge as the step applies it (jaxspark.field.external)
+        from .field.external import point_charge
 
-        e = e + d["tip"]["charge"] * np.asarray(
-            tip_unit_field(jnp.asarray(d["positions"]), d["tip"]["z"], d["tip"]["softening"]))
+        unit = point_charge(1.0, d["tip"]["z"], d["tip"]["softening"])
+        e = e + d["tip"]["charge"] * np.asarray(unit.field(jnp.asarray(d["positions"]), "axisym"))
     return e
+
+
+def _steady_state_settings(resolved: dict) -> dict:
+    """The SteadyState entry of the resolved scene's stop criteria (older files: the leader-tip
+    initial builder's ``steady_state``); {} if neither."""
+    for c in resolved.get("stop", []) or []:
+        if isinstance(c, dict) and c.get("type") == "SteadyState":
+            return c
+    init = resolved.get("initial", {})
+    return (init.get("steady_state", {}) if isinstance(init, dict) else {}) or {}
 
 
 def _steady_state_block(traj, resolved: dict) -> dict:
@@ -224,9 +235,9 @@ def _steady_state_block(traj, resolved: dict) -> dict:
     SteadyState settings from the resolved TOML if present, else the defaults)."""
     import numpy as np
 
-    from .scenes.leader_tip import SteadyState, steady_state_reached
+    from .stop import SteadyState, steady_state_reached
 
-    cfg = (resolved.get("initial", {}) or {}).get("steady_state", {}) or {}
+    cfg = _steady_state_settings(resolved)
     kw = {k: cfg[k] for k in ("power_rtol", "velocity_rtol", "window") if k in cfg}
     settings = SteadyState(**kw)
     obs = traj.observables

@@ -33,7 +33,6 @@ __all__ = [
     "plot_profiles",
     "plot_observables",
     "plot_run",
-    "plot_all",
     "run_data",
 ]
 
@@ -316,6 +315,3 @@ def _extent(d: dict):
     span = float(np.max(hi - lo)) or 1.0
     r0 = 0.0 if d["geometry"] == "axisym" else float(lo[0]) - 0.05 * span
     return ((r0, r0 + 1.1 * span), (float(lo[-1]) - 0.05 * span, float(lo[-1]) + 1.05 * span))
-
-
-plot_all = plot_run  # the name the CLI looks for first

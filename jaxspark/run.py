@@ -188,28 +188,6 @@ def grow_tree_capacity(scene: Scene, state: State) -> Scene:
     return dataclasses.replace(scene, solver=solver)
 
 
-def _no_initial(scene, key):  # pragma: no cover - never called: the driver has its state
-    raise RuntimeError("dynamics_scene(...) has no initial condition")
-
-
-def dynamics_scene(scene: Scene, params):
-    """(scene', params') with the same dynamics, keyed only on what the step compiles.
-
-    The seed, initial condition, analytic reference and description are not part of the step;
-    an external point charge Q enters as sign(Q) x 1 C with ``log_external`` shifted by ln|Q|
-    (the step scales it by exp(log_external)), so scenes that differ only in those share one
-    compiled chunk (a seed ensemble of the leader tip, whose tip charge is refitted per seed,
-    compiled once per seed before). Gradients w.r.t. log_external are unchanged (a shift).
-    """
-    changes = dict(seed=0, reference=None, description="", initial=_no_initial)
-    ext = scene.external
-    if (ext.kind == "point_charge" and ext.charge != 0.0 and isinstance(params, dict)
-            and "log_external" in params):
-        changes["external"] = dataclasses.replace(ext, charge=math.copysign(1.0, ext.charge))
-        params = dict(params, log_external=params["log_external"] + math.log(abs(ext.charge)))
-    return dataclasses.replace(scene, **changes), params
-
-
 # =============================================================================================
 def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
             n_steps: Optional[int] = None, chunk_steps: Optional[int] = None,
@@ -219,7 +197,8 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
 
     Stops at ``t_end`` [s] or after ``n_steps`` steps (whichever first; neither: scene.t_end),
     or when ``stop(state, observables)`` (called after each chunk with that chunk's
-    observables) returns a reason string (e.g. a steady-state criterion). ``state``/``carry``
+    observables) returns a reason string (``scene.make_stop()``: the scene's own stop
+    criteria, e.g. the leader tip's steady state; see jaxspark.stop). ``state``/``carry``
     resume a run (carry as yielded). Observables of a chunk cover only the rows where the run
     advanced.
     """
@@ -236,12 +215,12 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
     elif int(state.step) == 0:
         scene.check_state(state)
     if carry is None:
-        carry = _compiled_init_carry(scene)(state)
+        carry = _compiled_init_carry(scene.without_setup())(state)
     chunk_steps = int(chunk_steps or scene.chunk_steps)
     n_blocks, k = chunk_shape(scene, chunk_steps)
-    # compile against the scene's dynamics only: a new seed (or a refitted tip charge) reuses
-    # the compiled chunk instead of recompiling it
-    dyn, dyn_params = dynamics_scene(scene, params)
+    # compile against the scene's compiled part only: a new seed (or a refitted tip charge)
+    # reuses the compiled chunk instead of recompiling it
+    dyn, dyn_params = scene.compiled_part(params)
     stepper = make_step(dyn)
     nbrs = stepper.neighbors(state)
     t_stop = jnp.asarray(np.inf if t_end is None else float(t_end), state.positions.dtype)

@@ -60,7 +60,9 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from . import units
+from ._checks import err as _err
 from .geometry import check_geometry, spatial_dim
+from .setup import Setup
 
 __all__ = [
     "Transport",
@@ -70,6 +72,7 @@ __all__ = [
     "Safety",
     "Solver",
     "Scene",
+    "Setup",
     "MOTIONS",
     "LIMITERS",
 ]
@@ -85,10 +88,6 @@ CHEMISTRY_COUPLINGS = ("conservative", "local")
 #: names of the time-step limiters, in the order their index is recorded (StepInfo.limiter)
 LIMITERS = ("cfl", "acceleration", "dielectric", "diffusion", "chemistry", "dt_max", "t_end", "fixed",
             "fallback")
-
-
-def _err(name: str, value: Any, expected: str) -> ValueError:
-    return ValueError(f"{name}: got {value!r}; expected {expected}")
 
 
 def _check_unit_interval(name: str, value: float) -> float:
@@ -387,38 +386,126 @@ class Solver:
 
 
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
+def _compiled_part_only(scene, key):  # never called: the driver has its state
+    raise RuntimeError(f"scene {scene.name!r}: the compiled part (Scene.without_setup()) has no "
+                       "initial condition")
+
+
+#: the keyword arguments of Scene(...) that go into its Setup
+SETUP_KEYS = ("initial", "seed", "t_end", "reference", "stop")
+
+
+@dataclass(frozen=True, init=False)
 class Scene:
-    """A complete static simulation description (hashable; see the module docstring).
+    """A complete static simulation description (hashable; see the module docstring): the part
+    the step compiles plus a :class:`jaxspark.setup.Setup` (how a run starts and ends).
 
     name; geometry "3d" | "2d" | "axisym"; domain: ((lo, hi), ...) one pair per coordinate [m]
     (axisym: the first pair is r, with lo = 0 the symmetry axis). Boundaries are open: a
     particle that leaves the box is masked (alive = False) and its charge tallied as outflow;
     in axisym a particle crossing r = 0 is reflected (r -> -r, v_r -> -v_r).
     species: tuple of :class:`ParticleSpecies` (State.species indexes it).
-    initial: hashable callable (scene, key) -> State; reference: optional hashable callable
-    (scene, t) -> dict of analytic values. t_end [s]: default run length; observe_every K:
-    observables every K steps; chunk_steps: steps per compiled chunk (a multiple of K);
-    seed: PRNG seed for :meth:`initial_state`; description: one paragraph for users.
+    observe_every K: observables every K steps; chunk_steps: steps per compiled chunk (a
+    multiple of K); description: one paragraph for users (not compiled).
+    setup: the Setup; ``Scene(..., initial=, seed=, t_end=, reference=, stop=)`` fill it (and
+    ``scene.initial``, ``scene.seed``, ``scene.t_end``, ``scene.reference``, ``scene.stop``
+    read it): initial: hashable callable (scene, key) -> State; reference: optional hashable
+    callable (scene, t) -> dict of analytic values; t_end [s]: default run length; seed: PRNG
+    seed for :meth:`initial_state`; stop: stop criteria (:mod:`jaxspark.stop`) for
+    :meth:`make_stop`.
     """
 
     name: str
     geometry: str
     domain: tuple
     species: tuple
-    initial: Callable
     gas: Gas = field(default_factory=Gas)
     external: ExternalField = field(default_factory=ExternalField)
     space_charge: bool = True
     energy: bool = False
     chemistry: Optional[str] = None
     solver: Solver = field(default_factory=Solver)
-    t_end: float = 1e-9
     observe_every: int = 10
     chunk_steps: int = 100
-    seed: int = 0
-    reference: Optional[Callable] = None
     description: str = ""
+    setup: Setup = field(default_factory=Setup)
+
+    def __init__(self, name: str, geometry: str, domain: tuple, species: tuple,
+                 initial: Optional[Callable] = None, gas: Optional[Gas] = None,
+                 external: Optional[ExternalField] = None, space_charge: bool = True,
+                 energy: bool = False, chemistry: Optional[str] = None,
+                 solver: Optional[Solver] = None, t_end: Optional[float] = None,
+                 observe_every: int = 10, chunk_steps: int = 100, seed: Optional[int] = None,
+                 reference: Optional[Callable] = None, description: str = "", *,
+                 setup: Optional[Setup] = None, stop: Optional[tuple] = None):
+        if setup is None:
+            setup = Setup()
+        elif not isinstance(setup, Setup):
+            raise _err("Scene.setup", setup, "a jaxspark.setup.Setup")
+        given = {"initial": initial, "seed": seed, "t_end": t_end, "reference": reference,
+                 "stop": stop}
+        given = {k: v for k, v in given.items() if v is not None}
+        if given:
+            setup = dataclasses.replace(setup, **given)
+        for k, v in (("name", name), ("geometry", geometry), ("domain", domain),
+                     ("species", species), ("gas", Gas() if gas is None else gas),
+                     ("external", ExternalField() if external is None else external),
+                     ("space_charge", space_charge), ("energy", energy),
+                     ("chemistry", chemistry), ("solver", Solver() if solver is None else solver),
+                     ("observe_every", observe_every), ("chunk_steps", chunk_steps),
+                     ("description", description), ("setup", setup)):
+            object.__setattr__(self, k, v)
+        self.__post_init__()
+
+    # --- the setup ----------------------------------------------------------------------
+    @property
+    def initial(self) -> Callable:
+        return self.setup.initial
+
+    @property
+    def seed(self) -> int:
+        return self.setup.seed
+
+    @property
+    def t_end(self) -> float:
+        return self.setup.t_end
+
+    @property
+    def reference(self) -> Optional[Callable]:
+        return self.setup.reference
+
+    @property
+    def stop(self) -> tuple:
+        return self.setup.stop
+
+    def make_stop(self) -> Optional[Callable]:
+        """A fresh stop callable ``(state, observables) -> reason | None`` for one run of this
+        scene from its stop criteria (``jaxspark.run.iterate(..., stop=scene.make_stop())``;
+        ``jaxspark run`` does that); None if the scene has none."""
+        return self.setup.make_stop()
+
+    def without_setup(self) -> "Scene":
+        """The compiled part: this scene with a blank Setup (no initial condition, seed 0, no
+        reference, no stop criteria) and no description. ``t_end`` stays: the step's fallback
+        time step (when nothing else limits it) is t_end / 100. The compile caches key on it,
+        so scenes that differ only in their Setup share the compiled step and chunk."""
+        return dataclasses.replace(
+            self, description="", setup=Setup(initial=_compiled_part_only, t_end=self.t_end))
+
+    def compiled_part(self, params):
+        """(:meth:`without_setup` with an external point charge Q as sign(Q) x 1 C, ``params``
+        with ``log_external`` shifted by ln|Q|): the same dynamics (the step scales the point
+        charge by exp(log_external); gradients w.r.t. log_external are unchanged, a shift),
+        so scenes whose only other difference is the point charge's magnitude (the leader tip's
+        charge is refitted per seed) share one compiled chunk."""
+        model = self.without_setup()
+        ext = model.external
+        if (ext.kind == "point_charge" and ext.charge != 0.0 and isinstance(params, dict)
+                and "log_external" in params):
+            model = dataclasses.replace(
+                model, external=dataclasses.replace(ext, charge=math.copysign(1.0, ext.charge)))
+            params = dict(params, log_external=params["log_external"] + math.log(abs(ext.charge)))
+        return model, params
 
     def __post_init__(self):
         check_geometry(self.geometry)
@@ -463,7 +550,6 @@ class Scene:
             from .transport import scene_mechanism
 
             scene_mechanism(self)  # ValueError now if the species do not fit the mechanism
-        _check_pos("Scene.t_end", self.t_end)
         if int(self.observe_every) < 1:
             raise _err("Scene.observe_every", self.observe_every, "an integer >= 1")
         if int(self.chunk_steps) < 1 or int(self.chunk_steps) % int(self.observe_every):
@@ -471,12 +557,6 @@ class Scene:
                        f"a positive multiple of observe_every = {self.observe_every}")
         if not callable(self.initial):
             raise _err("Scene.initial", self.initial, "a callable (scene, key) -> State")
-        try:
-            hash(self.initial)
-            hash(self.reference)
-        except TypeError as exc:
-            raise _err("Scene.initial/reference", self.initial,
-                       f"hashable callables (e.g. frozen dataclasses): {exc}") from None
 
     # --- derived static facts ------------------------------------------------------------
     @property
@@ -636,8 +716,9 @@ class Scene:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        """A plain nested dict of the scene (for TOML / H5MD parameters). Callables appear as
-        ``{"type": qualified name, **their dataclass fields}``."""
+        """A plain nested dict of the scene (for TOML / H5MD parameters): its fields with the
+        Setup's flattened in (initial, t_end, seed, reference, stop). Callables and stop
+        criteria appear as ``{"type": qualified name, **their dataclass fields}``."""
 
         def conv(x):
             if type(x).__name__ == "Mechanism":
@@ -659,4 +740,7 @@ class Scene:
                 return {"type": getattr(x, "__qualname__", repr(x))}
             return x
 
-        return conv(self)
+        order = ("name", "geometry", "domain", "species", "initial", "gas", "external",
+                 "space_charge", "energy", "chemistry", "solver", "t_end", "observe_every",
+                 "chunk_steps", "seed", "reference", "description", "stop")
+        return {"type": type(self).__qualname__, **{k: conv(getattr(self, k)) for k in order}}

@@ -60,6 +60,9 @@ class FakeScene:
     def to_dict(self):
         return dataclasses.asdict(self)
 
+    def make_stop(self):
+        return None  # no stop criteria of its own: the run ends at t_end / n_steps
+
 
 def _builder(*, n: int = 8, seed: int = 0, speed: float = 1.0, sleep: float = 0.0,
              bad: bool = False):
@@ -139,6 +142,7 @@ def install_fakes(modules=None):
     """Put the stand-ins in sys.modules (modules: a dict to record the previous entries)."""
     run = types.ModuleType("jaxspark.run")
     run.iterate = _iterate
+    run.OBSERVABLE_UNITS = {}
     new = {"jaxspark.scenes": _fake_scenes_module(), "jaxspark.run": run}
     for k, v in new.items():
         if modules is not None:
@@ -154,12 +158,9 @@ def fake_main(argv):
 
 @pytest.fixture
 def fakes(monkeypatch):
-    # the summary's diagnostics import jaxspark.scenes.leader_tip: load the real one before the
-    # registry is replaced by the stand-in (else this file fails when run on its own)
-    import jaxspark.scenes.leader_tip  # noqa: F401
-
     run = types.ModuleType("jaxspark.run")
     run.iterate = _iterate
+    run.OBSERVABLE_UNITS = {}
     monkeypatch.setitem(sys.modules, "jaxspark.scenes", _fake_scenes_module())
     monkeypatch.setitem(sys.modules, "jaxspark.run", run)
     return run
@@ -219,8 +220,10 @@ def test_scenes_lists_registry(fakes, capsys):
     assert "A random walk for the CLI tests." in out
 
 
-def test_scenes_without_registry(monkeypatch, capsys):
-    monkeypatch.setitem(sys.modules, "jaxspark.scenes", types.ModuleType("jaxspark.scenes"))
+def test_scenes_with_an_empty_registry(monkeypatch, capsys):
+    empty = _fake_scenes_module()
+    empty.names = lambda: []
+    monkeypatch.setitem(sys.modules, "jaxspark.scenes", empty)
     code, _, err = run_cli(["scenes"], capsys)
     assert_usage_error(code, err, "no scenes are registered yet")
 
@@ -310,19 +313,6 @@ def test_calibrate_bad_config_key(capsys, tmp_path):
     assert_usage_error(code, err, "unknown key 'x'")
 
 
-def test_run_without_driver(monkeypatch, capsys, tmp_path):
-    """Until jaxspark.simulate lands, `run` fails cleanly and writes nothing."""
-    import jaxspark
-
-    monkeypatch.setitem(sys.modules, "jaxspark.scenes", _fake_scenes_module())
-    monkeypatch.setitem(sys.modules, "jaxspark.run", None)
-    monkeypatch.delattr(jaxspark, "simulate", raising=False)
-    out = tmp_path / "o.h5"
-    code, _, err = run_cli(["run", "walk", "--out", str(out)], capsys)
-    assert_usage_error(code, err, "jaxspark.simulate is not available yet")
-    assert not out.exists()
-
-
 # =============================================================================================
 # run -> H5MD -> summary
 # =============================================================================================
@@ -385,33 +375,6 @@ def test_run_from_toml_and_t_end(fakes, capsys, tmp_path):
     assert traj.time[-1] >= 1.2e-8 and traj.time[-2] < 1.2e-8
     assert np.all(np.diff(traj.step)[1:-1] == 4)
     assert traj.n_particles == 3
-
-
-def test_run_fallback_to_simulate(monkeypatch, capsys, tmp_path):
-    """With only jaxspark.simulate (no iterate), the final state and observables are written."""
-    import jaxspark
-
-    sc = _builder(n=4)
-    calls = {}
-
-    def simulate(scene, params=None, *, t_end=None, n_steps=None):
-        calls.update(t_end=t_end, n_steps=n_steps)
-        st = scene.initial_state()._replace(step=jnp.asarray(7, jnp.int32),
-                                            time=jnp.asarray(7e-9))
-        obs = {"step": np.arange(1, 8), "time": np.arange(1, 8) * 1e-9, "dt": np.full(7, 1e-9)}
-        return types.SimpleNamespace(state=st, observables=obs, stop_reason="steady_state")
-
-    monkeypatch.setitem(sys.modules, "jaxspark.scenes", _fake_scenes_module())
-    monkeypatch.setitem(sys.modules, "jaxspark.run", None)
-    monkeypatch.setattr(jaxspark, "simulate", simulate, raising=False)
-    out = tmp_path / "s.h5"
-    code, _, err = run_cli(["run", "walk", "--n", "4", "--out", str(out), "--no-progress"], capsys)
-    assert code == 0, err
-    assert calls == {"t_end": sc.t_end, "n_steps": None}
-    traj = io.read_h5md(out)
-    np.testing.assert_array_equal(traj.step, [0, 7])  # the initial state, then the result
-    assert traj.observables["dt"].unit == "s"
-    assert traj.run_info["stop_reason"] == "steady_state"
 
 
 def test_nan_guard_error_is_one_line(fakes, monkeypatch, capsys, tmp_path):
@@ -618,23 +581,20 @@ def test_plot_calls_plot_module(monkeypatch, capsys, tmp_path):
         w.append(states[0])
     seen = {}
 
-    def plot_all(traj, out_dir):
+    def plot_run(traj, out_dir):
         seen["n"] = traj.n_frames
         p = os.path.join(out_dir, "fig.png")
         open(p, "wb").close()
         return [p]
 
     mod = types.ModuleType("jaxspark.plot")
-    mod.plot_all = plot_all
+    mod.plot_run = plot_run
     monkeypatch.setitem(sys.modules, "jaxspark.plot", mod)
     out_dir = tmp_path / "figs" / "sub"
     code, out, err = run_cli(["plot", str(path), "--out", str(out_dir)], capsys)
     assert code == 0, err
     assert seen == {"n": 1} and out.strip() == str(out_dir / "fig.png")
 
-    monkeypatch.setitem(sys.modules, "jaxspark.plot", types.ModuleType("jaxspark.plot"))
-    code, _, err = run_cli(["plot", str(path), "--out", str(out_dir)], capsys)
-    assert_usage_error(code, err, "jaxspark.plot.plot_all(trajectory, out_dir) is not available")
     (tmp_path / "file").write_text("")
     code, _, err = run_cli(["plot", str(path), "--out", str(tmp_path / "file")], capsys)
     assert_usage_error(code, err, "exists and is not a directory")

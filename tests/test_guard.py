@@ -104,7 +104,7 @@ def test_ledgers_close_and_a_drifting_ledger_warns(small):
 
 def test_seeds_share_one_compiled_chunk():
     """Scenes that differ only in seed (and, for the leader tip, the refitted tip charge) compile
-    the chunk once: the driver keys compilation on jaxspark.run.dynamics_scene."""
+    the chunk once: the driver keys compilation on the scene's compiled part (Scene.compiled_part)."""
     a, b = (scenes.get("gaussian-drift", n_per_axis=5, seed=s) for s in (3, 4))
     assert a != b
     jrun._compiled_chunk.cache_clear()
@@ -114,15 +114,15 @@ def test_seeds_share_one_compiled_chunk():
     assert int(ra.state.step) == int(rb.state.step) == 2
 
 
-def test_dynamics_scene_keeps_the_point_charge_field():
+def test_compiled_part_keeps_the_point_charge_field():
     from jaxspark.step import _external_field
 
     sc = scenes.get("leader-tip")
     p = sc.default_params()
-    dyn, dp = jrun.dynamics_scene(sc, p)
+    dyn, dp = sc.compiled_part(p)
     q = sc.external.charge
     assert q < 0 and dyn.external.charge == -1.0 and dyn.seed == 0
-    assert dyn == jrun.dynamics_scene(scenes.get("leader-tip", seed=5), p)[0]
+    assert dyn == scenes.get("leader-tip", seed=5).compiled_part(p)[0]
     pts = np.array([[0.0, 0.05], [0.01, 0.1], [0.03, 0.12]])
     e0 = np.asarray(_external_field(sc, p).field(jnp.asarray(pts), "axisym"))
     e1 = np.asarray(_external_field(dyn, dp).field(jnp.asarray(pts), "axisym"))

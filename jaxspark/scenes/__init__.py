@@ -17,9 +17,8 @@ A scene module registers a *builder*: a function with keyword-only defaults that
     jaxspark.scenes.describe("my-scene")      # the builder's docstring summary
 
 Unknown names and unknown override keys raise ``jaxspark.validate.ConfigError`` (a ValueError)
-naming the nearest match. Built-in scene modules are imported lazily on first use, so a module
-that fails to import (work in progress) does not break the others; its error is re-raised when
-its scene is asked for.
+naming the nearest match. Built-in scene modules are imported on first use of the registry
+(an error while importing one propagates).
 """
 
 from __future__ import annotations
@@ -33,7 +32,6 @@ __all__ = ["register", "get", "names", "defaults", "describe", "BUILTIN_MODULES"
 _REGISTRY: Dict[str, Callable[..., Any]] = {}
 #: modules imported on first use of the registry; each registers its scenes on import
 BUILTIN_MODULES = ("jaxspark.scenes.validation", "jaxspark.scenes.leader_tip")
-_IMPORT_ERRORS: Dict[str, BaseException] = {}
 _loaded = False
 
 
@@ -62,15 +60,9 @@ def _load() -> None:
     global _loaded
     if _loaded:
         return
-    _loaded = True
     for mod in BUILTIN_MODULES:
-        try:
-            importlib.import_module(mod)
-        except ModuleNotFoundError as exc:
-            if exc.name != mod:  # the module exists but something it imports is missing
-                _IMPORT_ERRORS[mod] = exc
-        except Exception as exc:  # noqa: BLE001 -- kept and re-raised on use
-            _IMPORT_ERRORS[mod] = exc
+        importlib.import_module(mod)
+    _loaded = True
 
 
 def names() -> list:
@@ -84,9 +76,8 @@ def _builder(name: str):
     if name not in _REGISTRY:
         from ..validate import ConfigError, suggest
 
-        broken = "".join(f"; module {m} failed to import: {e!r}" for m, e in _IMPORT_ERRORS.items())
         raise ConfigError(f"scene: unknown name {name!r}{suggest(name, _REGISTRY)} "
-                          f"(known: {', '.join(sorted(_REGISTRY))}){broken}")
+                          f"(known: {', '.join(sorted(_REGISTRY))})")
     return _REGISTRY[name]
 
 

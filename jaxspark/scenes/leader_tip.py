@@ -32,8 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import units
+from .._checks import err as _err
 from ..scene import ExternalField, Gas, ParticleSpecies, Scene, Solver, Transport
 from ..state import State, make_state
+from ..stop import SteadyState, SteadyStateCheck, steady_state_reached, steady_state_stop
+from . import register
 
 __all__ = [
     "TipPhysics",
@@ -74,10 +77,6 @@ _MU_POS_N0 = 2.34e-4  # m^2/(V s)
 _N0_ML = 2.5e25  # m^-3
 _ION_MASS = 28.85 * units.AMU  # kg: lumped N2+/O2+ (as jaxspark.chemistry.mechanisms "M+", "net")
 _GAS_MASS = 28.96 * units.AMU  # kg: mean molecular mass of dry air (78 % N2, 21 % O2, 1 % Ar)
-
-
-def _err(name, value, expected) -> ValueError:
-    return ValueError(f"{name}: got {value!r}; expected {expected}")
 
 
 # =============================================================================================
@@ -538,118 +537,9 @@ def fit_central_charge(zone: AvalancheZone, positions, charges, h, *, softening:
                             rel_max=float(np.sqrt(err2.max())), n_points=int(pts.shape[0]))
 
 
-# =============================================================================================
-# 5. steady state (PAPER.md 3.2)
-# =============================================================================================
-@dataclass(frozen=True)
-class SteadyState:
-    """Steady-state criteria (static settings).
-
-    (a) power balance: max over the trailing window of |P_field - P_loss| / |P_field| <=
-        power_rtol (P_field: power the charged particles draw from the field, W; P_loss: their
-        collisional loss rate, W);
-    (b) mean velocity: (max - min) / |mean| of the magnitude of the whole-system mean particle
-        velocity over the window <= velocity_rtol.
-    window [s]: both must hold over the last ``window`` seconds of recorded observables (the
-    record must span at least that long). Keys name the observables series.
-    """
-
-    power_rtol: float = 0.05
-    velocity_rtol: float = 0.02
-    window: float = 1.0e-8
-    power_key: str = "power"
-    loss_key: str = "collisional_loss"
-    velocity_key: str = "mean_velocity"
-    time_key: str = "time"
-
-    def __post_init__(self):
-        for name in ("power_rtol", "velocity_rtol", "window"):
-            v = float(getattr(self, name))
-            if not (v > 0) or not math.isfinite(v):
-                raise _err(f"SteadyState.{name}", v, "a finite number > 0")
-
-
-class SteadyStateCheck(NamedTuple):
-    """reached = power_balanced and velocity_steady; power_imbalance and velocity_change are the
-    window maxima (relative); covered: the record spans the window."""
-
-    reached: jax.Array
-    power_balanced: jax.Array
-    velocity_steady: jax.Array
-    power_imbalance: jax.Array
-    velocity_change: jax.Array
-    covered: jax.Array
-
-
-def steady_state_reached(observables, settings: SteadyState = SteadyState(), *,
-                         valid=None, xp=jnp) -> SteadyStateCheck:
-    """Evaluate :class:`SteadyState` on observables series (dict of (T,) arrays: time, power,
-    loss, speed). ``valid`` (T,) bool masks unrecorded slots of a fixed-size buffer. Pure jnp:
-    works on host arrays and under jit; ``xp=numpy`` evaluates the same expressions on the host
-    (no dispatch or compilation: the run's stop criterion)."""
-    jnp = xp  # noqa: F811 -- the array module of every expression below
-    for k in (settings.time_key, settings.power_key, settings.loss_key, settings.velocity_key):
-        if k not in observables:
-            raise ValueError(f"observables: missing series {k!r} (have {sorted(observables)})")
-    t = jnp.asarray(observables[settings.time_key])
-    p = jnp.asarray(observables[settings.power_key])
-    loss = jnp.asarray(observables[settings.loss_key])
-    v = jnp.asarray(observables[settings.velocity_key])
-    if v.ndim > 1:  # a mean velocity vector: use its magnitude
-        v = jnp.sqrt(jnp.sum(v * v, axis=tuple(range(1, v.ndim))))
-    ok = jnp.ones(t.shape, bool) if valid is None else jnp.asarray(valid, bool)
-    t_last = jnp.max(jnp.where(ok, t, -jnp.inf))
-    t_first = jnp.min(jnp.where(ok, t, jnp.inf))
-    in_win = ok & (t >= t_last - settings.window)
-    covered = (t_last - t_first >= settings.window) & (jnp.sum(in_win) >= 2)
-    tiny = jnp.finfo(jnp.result_type(p, float)).tiny
-    imb = jnp.abs(p - loss) / jnp.maximum(jnp.abs(p), tiny)
-    imb_max = jnp.max(jnp.where(in_win, imb, 0.0))
-    v_hi = jnp.max(jnp.where(in_win, v, -jnp.inf))
-    v_lo = jnp.min(jnp.where(in_win, v, jnp.inf))
-    v_mean = jnp.sum(jnp.where(in_win, v, 0.0)) / jnp.maximum(jnp.sum(in_win), 1)
-    dv = (v_hi - v_lo) / jnp.maximum(jnp.abs(v_mean), tiny)
-    pb = covered & (imb_max <= settings.power_rtol)
-    vs = covered & (dv <= settings.velocity_rtol)
-    return SteadyStateCheck(reached=pb & vs, power_balanced=pb, velocity_steady=vs,
-                            power_imbalance=imb_max, velocity_change=dv, covered=covered)
-
-
-def steady_state_stop(settings: SteadyState = SteadyState()):
-    """A stop criterion for :func:`jaxspark.run.iterate` / :func:`jaxspark.run.simulate`
-    (``stop=``): a host callable ``(state, observables) -> reason or None`` that appends each
-    chunk's observables rows to its own record and returns a reason string naming both
-    criteria and their window values once :func:`steady_state_reached` holds (both (a) and (b));
-    None otherwise (the run then goes on to t_end). Stateful: make one per run."""
-    keys = (settings.time_key, settings.power_key, settings.loss_key, settings.velocity_key)
-    record: dict = {k: [] for k in keys}
-
-    def stop(state, observables) -> Optional[str]:  # noqa: ARG001 -- the state is not needed
-        if any(k not in observables for k in keys):
-            return None
-        for k in keys:
-            record[k].append(np.asarray(jax.device_get(observables[k]), dtype=float))
-        series = {k: np.concatenate(v, axis=0) for k, v in record.items()}
-        if series[settings.time_key].shape[0] < 2:
-            return None
-        chk = steady_state_reached(series, settings, xp=np)
-        if not bool(chk.reached):
-            return None
-        return (f"steady_state: (a) power balance |P_field - P_loss|/P_field = "
-                f"{float(chk.power_imbalance):.3g} <= {settings.power_rtol:g} and (b) mean-velocity "
-                f"change {float(chk.velocity_change):.3g} <= {settings.velocity_rtol:g} over the "
-                f"last {settings.window:g} s")
-
-    return stop
-
-
 def steady_state_settings(scene: Scene) -> Optional[SteadyState]:
-    """The scene's SteadyState: ``scene.steady_state`` if the Scene has that field, else the
-    leader-tip initial builder's ``steady_state``; None if neither."""
-    s = getattr(scene, "steady_state", None)
-    if s is None:
-        s = getattr(scene.initial, "steady_state", None)
-    return s
+    """The scene's SteadyState: the first among its setup's stop criteria; None if none."""
+    return next((c for c in scene.setup.stop if isinstance(c, SteadyState)), None)
 
 
 # =============================================================================================
@@ -668,14 +558,8 @@ class LeaderTipInitial:
     exact_charge: bool = True
     physics: TipPhysics = field(default_factory=TipPhysics)
     h_eta: float = 1.2
-    steady_state: SteadyState = field(default_factory=SteadyState)
     fitted_charge: float = 0.0
     fit_rel_rms: float = 0.0
-
-    def make_stop(self):
-        """A fresh steady-state stop criterion for a run of this scene
-        (:func:`steady_state_stop`; the CLI's ``jaxspark run`` uses it)."""
-        return steady_state_stop(self.steady_state)
 
     def sample(self, key) -> ParticleSample:
         return sample_particles(key, avalanche_zone(self.physics), self.n, model=self.model,
@@ -743,15 +627,7 @@ def _species(model: str, gas_density: float, motion: str = "momentum") -> tuple:
     )
 
 
-def _register(fn):
-    try:
-        from . import register
-    except ImportError:  # registry not importable: the builder still works directly
-        return fn
-    return register("leader-tip")(fn)
-
-
-@_register
+@register("leader-tip")
 def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: float = T_END,
                tip_potential: float = 1.0e5, tip_max_field: float = 1.5e7,
                seed_density: float = 1.0e9, raether_meek: float = 18.0,
@@ -786,7 +662,7 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
     steady = SteadyState(power_rtol=float(power_rtol), velocity_rtol=float(velocity_rtol),
                          window=float(steady_window))
     init = LeaderTipInitial(n=int(n), model=model, weight=weight, exact_charge=bool(exact_charge),
-                            physics=physics, h_eta=solver.h_eta, steady_state=steady)
+                            physics=physics, h_eta=solver.h_eta)
     sample = init.sample(jax.random.PRNGKey(int(seed)))
     if model == "net":
         # No limiter can bind below dt_max here: the dielectric relaxation time of the largest
@@ -805,7 +681,7 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
                              softening=solver.softening, kernel=solver.field_kernel,
                              tip_softening=tip_soft)
     init = LeaderTipInitial(n=init.n, model=model, weight=weight, exact_charge=init.exact_charge,
-                            physics=physics, h_eta=init.h_eta, steady_state=steady,
+                            physics=physics, h_eta=init.h_eta,
                             fitted_charge=fit.charge, fit_rel_rms=fit.rel_rms)
     return Scene(
         name="leader-tip",
@@ -823,6 +699,7 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
         solver=solver,
         t_end=float(t_end),
         seed=int(seed),
+        stop=(steady,),
         description=("Tip of a negative leader in dry air (1 atm, 300 K), axisymmetric 20 cm box; "
                      f"tip U = {physics.tip_potential:.3g} V, Q_c = {fit.charge:.4g} C fitted to "
                      f"the avalanche-zone field; {n} {model} particles."),
