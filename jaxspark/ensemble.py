@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import err as _err
 from .scene import Scene
 
 __all__ = ["EnsembleResult", "ensemble", "member_keys", "stack_params", "make_mesh",
@@ -55,10 +56,6 @@ class EnsembleResult(NamedTuple):
     n_devices: int
     n_steps: int
     reached_t_end: np.ndarray
-
-
-def _err(name, value, expected) -> ValueError:
-    return ValueError(f"{name}: got {value!r}; expected {expected}")
 
 
 def member_keys(keys, seed: int = 0):

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check_positions
 from .kernels import get_kernel
 
 __all__ = [
@@ -47,10 +48,7 @@ __all__ = [
 def _check_positions(positions, geometry):
     if geometry not in ("axisym", "3d", "2d"):
         raise ValueError(f"geometry: got {geometry!r}; expected 'axisym', '3d' or '2d'")
-    d = {"axisym": 2, "2d": 2, "3d": 3}[geometry]
-    if jnp.ndim(positions) != 2 or jnp.shape(positions)[1] != d:
-        raise ValueError(f"positions: expected shape (N, {d}) for geometry {geometry!r}, "
-                         f"got {jnp.shape(positions)}")
+    check_positions(positions, geometry, values=False)
 
 
 def radial_distance(positions, center=(0.0, 0.0), geometry: str = "axisym"):

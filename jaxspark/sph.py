@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._checks import concrete as _concrete
 from .geometry import check_geometry, spatial_dim
 from .kernels import Kernel, get_kernel
 
@@ -54,16 +55,6 @@ _DET_MIN = 1e-3
 # =============================================================================================
 # input handling
 # =============================================================================================
-def _concrete(x) -> Optional[np.ndarray]:
-    """x as numpy if it is a concrete value, None under tracing."""
-    if isinstance(x, jax.core.Tracer):
-        return None
-    try:
-        return np.asarray(x)
-    except Exception:  # pragma: no cover - other abstract values
-        return None
-
-
 def _per_particle(name, x, n, dtype, allow_scalar=True, nonneg=False):
     x = jnp.asarray(x, dtype)
     if x.ndim == 0 and allow_scalar:

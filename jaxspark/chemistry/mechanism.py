@@ -24,7 +24,6 @@ Charge. A reaction whose tracked charge sum sum_s z_s changes is an error unless
 
 from __future__ import annotations
 
-import difflib
 import math
 import re
 from dataclasses import dataclass, field, replace
@@ -35,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import did_you_mean as _nearest
 from ..units import AMU, ELECTRON_MASS, ELEMENTARY_CHARGE, K_BOLTZMANN, TOWNSEND
 from . import air as _air
 from .tables import Table
@@ -409,11 +409,6 @@ def reaction(equation: str, rate: RateLaw, name: str, *, allow_charge_change: bo
 
 
 # --- mechanism -----------------------------------------------------------------------------
-def _nearest(name, options):
-    m = difflib.get_close_matches(name, list(options), n=1)
-    return f" (did you mean {m[0]!r}?)" if m else ""
-
-
 @dataclass(frozen=True)
 class Mechanism:
     """Species and reactions (static, hashable). Validated when built; see module docstring.

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import concrete as _concrete
 from ..geometry import check_geometry, spatial_dim
 from .pair import KERNEL_CHOICES, PairModel, coulomb_constant, pair_field, pair_length, pair_potential
 from .pair import resolve_pair_model
@@ -151,15 +152,6 @@ def direct_sum(
 # ------------------------------------------------------------------------------------------------
 # validation (values only when concrete, so jit / vmap / grad with tracers still work)
 # ------------------------------------------------------------------------------------------------
-def _concrete(x) -> Optional[np.ndarray]:
-    if isinstance(x, jax.core.Tracer):
-        return None
-    try:
-        return np.asarray(x)
-    except Exception:  # pragma: no cover - e.g. an abstract value
-        return None
-
-
 def _shape(x):
     return tuple(jnp.shape(x))
 

@@ -21,27 +21,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import check_geometry, spatial_dim
+from .._checks import check_positions as _check_positions
+from .._checks import concrete as _concrete
+from ..geometry import spatial_dim
 from .pair import PairModel, coulomb_constant, pair_field, pair_potential, resolve_pair_model
 
 __all__ = ["UniformField", "PointCharge", "uniform_field", "point_charge"]
-
-
-def _concrete(x):
-    return None if isinstance(x, jax.core.Tracer) else np.asarray(x)
-
-
-def _check_positions(positions, geometry):
-    check_geometry(geometry)
-    d = spatial_dim(geometry)
-    if jnp.ndim(positions) != 2 or jnp.shape(positions)[1] != d:
-        raise ValueError(f"positions: expected shape (N, {d}) for geometry {geometry!r}, got {jnp.shape(positions)}")
-    v = _concrete(positions)
-    if v is not None and not np.all(np.isfinite(v)):
-        raise ValueError("positions: expected finite coordinates, got NaN or inf")
-    if v is not None and geometry == "axisym" and np.any(v[:, 0] < 0):
-        raise ValueError(f"positions: axisym radius r must be >= 0, got min r = {v[:, 0].min()!r}")
-    return jnp.asarray(positions)
 
 
 @jax.tree_util.register_dataclass

@@ -35,7 +35,8 @@ import numpy as np
 
 from ..geometry import check_geometry
 from ..kernels import get_kernel
-from .direct import _check_common, _concrete, _lengths, _masked
+from .._checks import concrete as _concrete
+from .direct import _check_common, _lengths, _masked
 from .pair import PairModel, coulomb_constant, pair_length, point_field_factor, point_potential_factor
 from .pair import resolve_pair_model
 from . import axisym
