@@ -60,7 +60,9 @@ def run_quantities(scene, res, centre_radius: float, params) -> dict:
 
     st = res.state
     obs = {k: np.asarray(v) for k, v in res.observables.items()}
-    settings = scene.initial.steady_state
+    from jaxspark.scenes.leader_tip import steady_state_settings
+
+    settings = steady_state_settings(scene)
     t = obs["time"]
     win = t >= t[-1] - settings.window
     p_total = float(np.mean(obs["power"][win]))
@@ -341,7 +343,7 @@ def main(argv=None) -> int:
                     t1 = time.perf_counter()
                     try:
                         res = simulate(sc, params, t_end=args.t_end, state=state,
-                                       stop=sc.initial.make_stop())
+                                       stop=sc.make_stop())
                         row.update(run_quantities(sc, res, args.centre_radius, params))
                         row["wall_s"] = last_wall = time.perf_counter() - t1
                     except Exception as exc:  # noqa: BLE001 -- recorded, the study goes on

@@ -153,3 +153,80 @@ def test_default_params_pytree():
         _scene(species=(net,), chemistry="air_morrow_lowke")
     with pytest.raises(ValueError, match="mechanism"):
         _scene(chemistry="air_morow_lowke")
+
+
+def test_setup_is_split_from_the_compiled_part():
+    """A Scene is its compiled part plus a Setup: a new seed, initial builder, reference or stop
+    criterion changes the scene but not the compiled part the caches key on."""
+    from jaxspark.setup import Setup
+    from jaxspark.stop import SteadyState
+
+    a = _scene()
+    assert a.setup == Setup(initial=a.initial) and a.seed == 0 and a.stop == ()
+    same = Scene(name="t", geometry="2d", domain=((-1.0, 1.0), (-1.0, 1.0)),
+                 species=(E_SPECIES,), setup=Setup(initial=a.initial))
+    assert same == a and hash(same) == hash(a)
+    b = a.replace(seed=3, stop=(SteadyState(),), description="another")
+    assert b != a and b.seed == 3 and b.setup.seed == 3 and b.stop == (SteadyState(),)
+    assert b.initial is a.initial and b.t_end == a.t_end
+    c = a.replace(initial=GaussianLattice((0.0, 0.0), 0.2, 1.0, 0.5, 5))
+    assert a.without_setup() == b.without_setup() == c.without_setup()
+    assert a.without_setup() != a.replace(space_charge=False).without_setup()
+    # t_end stays in the compiled part: the step's fallback time step is t_end / 100
+    assert a.without_setup() != a.replace(t_end=2e-9).without_setup()
+    with pytest.raises(RuntimeError, match="no initial condition"):
+        a.without_setup().initial_state()
+    d = b.to_dict()
+    assert d["seed"] == 3 and d["initial"]["type"] == "GaussianLattice"
+    assert d["stop"] == [dict(type="SteadyState", power_rtol=0.05, velocity_rtol=0.02,
+                              window=1e-8, power_key="power", loss_key="collisional_loss",
+                              velocity_key="mean_velocity", time_key="time")]
+    assert a.make_stop() is None and callable(b.make_stop())
+
+
+def test_setup_rejects_bad_values():
+    from jaxspark.setup import Setup
+
+    with pytest.raises(ValueError, match="Scene.t_end: got -1.0"):
+        _scene(t_end=-1.0)
+    with pytest.raises(ValueError, match="Scene.initial"):
+        Scene(name="t", geometry="2d", domain=((-1.0, 1.0), (-1.0, 1.0)), species=(E_SPECIES,))
+    with pytest.raises(ValueError, match="Scene.stop"):
+        _scene(stop=("steady",))
+    with pytest.raises(ValueError, match="Scene.setup"):
+        _scene(setup={"seed": 1})
+    class Unhashable:
+        __hash__ = None
+
+        def __call__(self, scene, t):
+            return {}
+
+    with pytest.raises(ValueError, match="Scene.initial/reference"):
+        Setup(initial=lambda scene, key: None, reference=Unhashable())
+    with pytest.raises(ValueError, match="Scene.reference"):
+        Setup(initial=lambda scene, key: None, reference=[])
+
+
+def test_any_of_stop_criteria_first_reason_wins():
+    from dataclasses import dataclass
+
+    from jaxspark.stop import any_of
+
+    @dataclass(frozen=True)
+    class After:
+        n: int
+
+        def make(self):
+            calls = []
+
+            def stop(state, observables):
+                calls.append(1)
+                return f"after {self.n}" if len(calls) >= self.n else None
+
+            return stop
+
+    assert any_of(()) is None
+    stop = any_of((After(3), After(2)))
+    assert [stop(None, {}) for _ in range(3)] == [None, "after 2", "after 3"]
+    fresh = any_of((After(3), After(2)))  # each run gets fresh callables
+    assert fresh(None, {}) is None
