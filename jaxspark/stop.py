@@ -14,6 +14,7 @@ is its stop callable.
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
 from typing import Callable, NamedTuple, Optional
@@ -24,12 +25,21 @@ import numpy as np
 
 from ._checks import err as _err
 
-__all__ = ["SteadyState", "SteadyStateCheck", "steady_state_reached", "steady_state_stop",
+__all__ = ["StopCriterion", "SteadyState", "SteadyStateCheck", "steady_state_reached", "steady_state_stop",
            "any_of"]
 
 
+class StopCriterion(abc.ABC):
+    """Base of the stop criteria: a hashable (frozen dataclass) subclass whose :meth:`make`
+    returns a fresh host callable ``stop(state, observables) -> reason | None`` for one run."""
+
+    @abc.abstractmethod
+    def make(self) -> Callable:
+        """A fresh stop callable for one run (it may keep a record across chunks)."""
+
+
 @dataclass(frozen=True)
-class SteadyState:
+class SteadyState(StopCriterion):
     """Steady-state criteria (static settings).
 
     (a) power balance: max over the trailing window of |P_field - P_loss| / |P_field| <=
