@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-import math
 import warnings
 from typing import Any, Callable, Iterator, NamedTuple, Optional
 
