@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .geometry import check_geometry, spatial_dim
+from .geometry import check_geometry, smoothing_dim, spatial_dim
 from .kernels import Kernel, get_kernel
 
 __all__ = [
@@ -370,13 +370,13 @@ def smoothing_density(positions, h, pairs, *, geometry: str = "3d", kernel="cubi
     """
     a = _Inputs(positions, h, pairs, geometry, kernel, mask, 1, check_cutoff=False)
     dens, _ = _smoothing_density_jit(*a.arrays, **a.static)
-    return dens, (2 if a.geometry in ("2d", "axisym") else 3)
+    return dens, (smoothing_dim(a.geometry))
 
 
 def _smoothing_density(ctx: _Ctx, h):
     """(density, d density / d h_k) for the smoothing-length rule."""
     K = ctx.kernel
-    dim = 2 if ctx.geometry in ("2d", "axisym") else 3
+    dim = smoothing_dim(ctx.geometry)
     r = _safe_sqrt(jnp.sum(ctx.dx() ** 2, axis=-1))
     hk = h[ctx.k]
     ok = ctx.valid & ctx.alive[ctx.j]
@@ -423,7 +423,7 @@ def adapt_smoothing_length(positions, h0, pairs, eta: float = 1.2, n_iter: int =
 @_jit("eta", "n_iter", "lo", "hi")
 def _adapt(positions, h0, idx, alive, *, eta, n_iter, lo, hi, geometry, kernel, n_phi):
     ctx = _Ctx(positions, h0, idx, alive, geometry, kernel, n_phi)
-    dim = 2 if geometry in ("2d", "axisym") else 3
+    dim = smoothing_dim(geometry)
     x0 = jnp.log(h0)
 
     def body(_, x):

@@ -190,6 +190,8 @@ def field_method(scene: Scene, n: int) -> str:
     """The field method the step uses for n particles: "direct" or "tree" ("auto" resolved by
     the measured crossover, jaxspark.field.tree.choose_method)."""
     m = scene.solver.field_method
+    if scene.geometry == "1d":
+        return "direct"  # sheets: exact Gauss sum (jaxspark.field.slab), no tree
     if m == "auto":
         from .field.tree import choose_method
 

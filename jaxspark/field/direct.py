@@ -168,7 +168,7 @@ def _check_points(name: str, x, geometry: str):
     d = spatial_dim(geometry)
     shp = _shape(x)
     if len(shp) != 2 or shp[1] != d:
-        coords = {"3d": "(x, y, z)", "2d": "(x, y)", "axisym": "(r, z)"}[geometry]
+        coords = {"3d": "(x, y, z)", "2d": "(x, y)", "axisym": "(r, z)", "1d": "(x,)"}[geometry]
         raise ValueError(f"{name}: expected shape (N, {d}) of {coords} for geometry {geometry!r}, got shape {shp}")
     v = _concrete(x)
     if v is not None:
@@ -250,6 +250,20 @@ def _tree_module():
     return tree
 
 
+def _slab_field(positions, charges, softening, kernel, h, mask):
+    """geometry "1d": sheets, exact Gauss (jaxspark.field.slab); any method gives the same sum."""
+    from .slab import slab_field
+
+    if kernel == "plummer":
+        raise ValueError("kernel: 'plummer' has no sheet form in geometry '1d'; use None or an "
+                         "SPH kernel (cubic, quintic, wendland_c2)")
+    sv = _concrete(softening)
+    if kernel is None and (sv is None or float(sv) != 0.0):
+        raise ValueError(f"softening: sheets in geometry '1d' are bare or kernel-smeared; got "
+                         f"softening={softening!r} (give kernel=... and h instead)")
+    return slab_field(positions, charges, kernel=kernel, h=h, mask=mask)
+
+
 def _resolve_method(method, n, geometry):
     if method != "auto":
         return method
@@ -278,7 +292,8 @@ def electric_field(
     """Electric field at each particle from all the others, E (N, d) [V/m].
 
     positions (N, 3) m in "3d"; (N, 2) m in "2d" (line charges, ``charges`` in C/m) and in
-    "axisym" ((r, z), r >= 0, each particle a ring); charges (N,) C.
+    "axisym" ((r, z), r >= 0, each particle a ring); charges (N,) C; "1d": (N, 1) m, sheets
+    with charges in C/m^2, exact Gauss (jaxspark.field.slab).
     softening: the paper's alpha (kernel None), E_pair = Q r_vec / (4 pi eps0 |r| (r^2 + alpha^2));
     kernel: None | "plummer" (Q r_vec / (4 pi eps0 (r^2 + h^2)^1.5)) | "cubic" | "wendland_c2" |
     "quintic" | "wendland_c4" (charge smeared over the kernel: exactly Coulomb beyond the support)
@@ -290,6 +305,8 @@ def electric_field(
     "auto" (tree.choose_method). Works under jit / vmap / grad.
     """
     n = _check_common(positions, charges, geometry, softening, kernel, h, mask, method, theta)
+    if geometry == "1d":
+        return _slab_field(positions, charges, softening, kernel, h, mask)
     method = _resolve_method(method, n, geometry)
     if method == "tree":
         tree = _tree_module()
