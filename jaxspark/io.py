@@ -391,9 +391,11 @@ class H5MDWriter:
         if element in self._extra_units:
             return self._extra_units[element]
         if element == "charge":
-            return "C m-1" if self.geometry == "2d" else "C"
+            return {"2d": "C m-1", "1d": "C m-2"}.get(self.geometry, "C")
         for _, el, u3, u2 in _ELEMENTS:
             if el == element:
+                if self.geometry == "1d" and u2 is not None and u2 != u3:
+                    return u2.replace("m-1", "m-2")  # per area of a sheet
                 return u2 if self.geometry == "2d" else u3
         return None
 
@@ -833,7 +835,7 @@ def _read_h5md(p: str, *, group: Optional[str], frames: Optional[slice]) -> Traj
             geometry = _decode(par.attrs.get("geometry")) if "geometry" in par.attrs else None
         if geometry is None:
             d = particles["position"].shape[-1]
-            geometry = {3: "3d", 2: "2d"}.get(d, "3d")
+            geometry = {3: "3d", 2: "2d", 1: "1d"}.get(d, "3d")
         edges = pg["box/edges"][()] if "box/edges" in pg else None
         domain = par["domain"][()] if par is not None and "domain" in par else None
         ids = pg["id"][()] if "id" in pg and isinstance(pg["id"], h5py.Dataset) else None

@@ -140,6 +140,8 @@ def observe(scene: Scene, state: State, info: StepInfo, carry: dict) -> dict:
         "outflow_charge": carry["outflow_charge"],
         "chemistry_counts": carry["chemistry_counts"],
     }
+    for ob in scene.observers:
+        obs[ob.name] = ob(scene, state)
     for k in dg.LEDGER_TERMS:
         obs["ledger_" + k] = carry[k]
     obs["ledger_residual"] = dg.ledger_residual(carry["stored0"], stored, carry)

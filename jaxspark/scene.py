@@ -399,7 +399,9 @@ class Scene:
     initial: hashable callable (scene, key) -> State; reference: optional hashable callable
     (scene, t) -> dict of analytic values. t_end [s]: default run length; observe_every K:
     observables every K steps; chunk_steps: steps per compiled chunk (a multiple of K);
-    seed: PRNG seed for :meth:`initial_state`; description: one paragraph for users.
+    seed: PRNG seed for :meth:`initial_state`; description: one paragraph for users;
+    observers: scene-specific observables, hashable callables ``ob(scene, state) -> array``
+    with attributes ``name`` and ``unit`` (SI), recorded by jaxspark.run beside the built-in ones.
     """
 
     name: str
@@ -419,6 +421,7 @@ class Scene:
     seed: int = 0
     reference: Optional[Callable] = None
     description: str = ""
+    observers: tuple = ()
 
     def __post_init__(self):
         check_geometry(self.geometry)
@@ -469,11 +472,19 @@ class Scene:
         if int(self.chunk_steps) < 1 or int(self.chunk_steps) % int(self.observe_every):
             raise _err("Scene.chunk_steps", self.chunk_steps,
                        f"a positive multiple of observe_every = {self.observe_every}")
+        obs = tuple(self.observers)
+        for ob in obs:
+            if not (callable(ob) and isinstance(getattr(ob, "name", None), str)
+                    and isinstance(getattr(ob, "unit", None), str)):
+                raise _err("Scene.observers", ob, "hashable callables (scene, state) -> array "
+                           "with str attributes name and unit")
+        object.__setattr__(self, "observers", obs)
         if not callable(self.initial):
             raise _err("Scene.initial", self.initial, "a callable (scene, key) -> State")
         try:
             hash(self.initial)
             hash(self.reference)
+            hash(self.observers)
         except TypeError as exc:
             raise _err("Scene.initial/reference", self.initial,
                        f"hashable callables (e.g. frozen dataclasses): {exc}") from None
@@ -493,7 +504,7 @@ class Scene:
         """Units of the observables jaxspark.run records."""
         from .run import OBSERVABLE_UNITS
 
-        return dict(OBSERVABLE_UNITS)
+        return {**OBSERVABLE_UNITS, **{ob.name: ob.unit for ob in self.observers}}
 
     @property
     def n_species(self) -> int:
