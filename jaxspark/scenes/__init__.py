@@ -32,7 +32,8 @@ __all__ = ["register", "get", "names", "defaults", "describe", "BUILTIN_MODULES"
 
 _REGISTRY: Dict[str, Callable[..., Any]] = {}
 #: modules imported on first use of the registry; each registers its scenes on import
-BUILTIN_MODULES = ("jaxspark.scenes.validation", "jaxspark.scenes.leader_tip")
+BUILTIN_MODULES = ("jaxspark.scenes.validation", "jaxspark.scenes.leader_tip",
+                   "jaxspark.scenes.planar_front")
 _IMPORT_ERRORS: Dict[str, BaseException] = {}
 _loaded = False
 

@@ -1,0 +1,250 @@
+"""Planar ionisation fronts in air (``planar-front``): electrons (drift + diffusion, local field
+approximation), immobile positive and negative ions, ionisation and attachment from the
+mechanism, space charge on, in the 1-D slab geometry (sheets, exact Gauss field).
+
+The applied field points along -x for ``polarity="negative"`` (electrons drift to +x, the
+negative front runs with them) and along +x for ``"positive"`` (electrons drift to -x, the front
+runs against them into a uniform background ionisation): both fronts move to +x. A Gaussian seed
+of neutral plasma starts at ``x_seed``. Ahead of a negative front the field is the applied one,
+E+ = ``field``, and the pulled front moves at v* = v_d(E+) + 2 sqrt(D(E+) nu(E+)) with
+nu = (alpha - eta) v_d (Ebert, van Saarloos and Caroli, PRE 55, 1530 (1997)); from a steep seed
+v(t) = v* - 3 / (2 lambda* t), lambda* = sqrt(nu / D) (Ebert and van Saarloos, Physica D 146, 1
+(2000)). ``particles_per_efold`` = 1 / (lambda* spacing) sets the electron lattice.
+
+Observable ``front_position`` [m]: the largest x where the electron density (SPH scatter density
+at the electron sheets) crosses half its maximum, linearly interpolated between sheets.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import units
+from ..scene import ExternalField, Gas, ParticleSpecies, Safety, Scene, Solver, Transport
+from ..state import make_state
+from . import register
+
+__all__ = ["FrontSeed", "FrontPosition", "front_density", "leading_edge", "planar_front",
+           "MECHANISMS", "POLARITIES"]
+
+MECHANISMS = ("air_analytic", "air_morrow_lowke")
+POLARITIES = ("negative", "positive")
+SPECIES = ("e", "M+", "M-")
+#: smallest count per sheet relative to the seed's peak: grown by e^(nu t) over a run it stays
+#: ~1e-200 of the front's density, so it neither pre-ionises nor truncates the leading edge
+COUNT_FLOOR = 1e-260
+
+
+def _lattice(lo, hi, spacing):
+    k0 = math.ceil(lo / spacing - 1e-9)
+    k1 = math.floor(hi / spacing + 1e-9)
+    return np.arange(k0, k1 + 1) * spacing
+
+
+@dataclass(frozen=True)
+class FrontSeed:
+    """Sheets on one lattice (spacing [m], aligned at x = 0): electrons over ``e_region``, M+ and
+    M- over ``ion_region`` ((lo, hi) m). Electron and M+ densities n(x) = peak exp(-(x -
+    x_seed)^2 / (2 width^2)) + background [m^-3] (neutral); M- empty. counts = n spacing per
+    m^2; h = h_factor spacing."""
+
+    spacing: float
+    x_seed: float
+    width: float
+    peak: float
+    background: float
+    e_region: tuple
+    ion_region: tuple
+    h_factor: float = 1.3
+
+    def density(self, x):
+        return self.peak * np.exp(-0.5 * ((x - self.x_seed) / self.width) ** 2) + self.background
+
+    def __call__(self, scene: Scene, key):
+        xe = _lattice(*self.e_region, self.spacing)
+        xi = _lattice(*self.ion_region, self.spacing)
+        pos = np.concatenate([xe, xi, xi])[:, None]
+        counts = np.concatenate([self.density(xe), self.density(xi), 0.0 * xi]) * self.spacing
+        # counts must be > 0: a floor far below anything the front can grow from (e^-600)
+        counts = np.maximum(counts, COUNT_FLOOR * self.peak * self.spacing)
+        species = np.concatenate([np.zeros(len(xe)), np.ones(len(xi)), np.full(len(xi), 2)])
+        return make_state(pos, counts, geometry=scene.geometry, species=species.astype(np.int32),
+                          h=self.h_factor * self.spacing, key=key)
+
+
+def front_density(state, species: int = 0, kernel: str = "cubic"):
+    """(x sorted (N,), density (N,) m^-3, alive-and-of-species mask (N,)) of one species' sheets:
+    the SPH scatter density n(x_k) = sum_j c_j W_1(x_k - x_j, h_j) at its own sorted sheets
+    (all pairs of that species: O(N_s^2)); masked rows have density 0 and x = +inf."""
+    from ..kernels import get_kernel
+
+    K = get_kernel(kernel)
+    m = state.alive & (state.species == species)
+    x = jnp.where(m, state.positions[:, 0], jnp.inf)
+    order = jnp.argsort(x)
+    xs, cs, hs, ms = x[order], state.counts[order], state.h[order], m[order]
+    xf = jnp.where(ms, xs, 0.0)
+    r = jnp.abs(xf[:, None] - xf[None, :])
+    w = jnp.where(ms[None, :], K.w(r, hs[None, :], 1), 0.0)
+    dens = jnp.where(ms, w @ jnp.where(ms, cs, 0.0), 0.0)
+    return xs, dens, ms
+
+
+@dataclass(frozen=True)
+class FrontPosition:
+    """Observable ``front_position`` [m]: the largest x at which the species' density crosses
+    half its maximum (linear interpolation to the next sheet)."""
+
+    species: int = 0
+    name: str = "front_position"
+    unit: str = "m"
+
+    def __call__(self, scene, state):
+        xs, n, ok = front_density(state, self.species, scene.solver.sph_kernel)
+        half = 0.5 * jnp.max(n)
+        above = ok & (n >= half)
+        idx = jnp.arange(n.shape[0])
+        i = jnp.max(jnp.where(above, idx, -1))
+        i = jnp.maximum(i, 0)
+        j = jnp.minimum(i + 1, n.shape[0] - 1)
+        has_next = ok[j] & (j > i)
+        dn = n[i] - n[j]
+        frac = jnp.where(has_next & (dn > 0), (n[i] - half) / jnp.where(dn > 0, dn, 1.0), 0.0)
+        return xs[i] + jnp.where(has_next, frac * (xs[j] - xs[i]), 0.0)
+
+
+def _coefficients(mechanism, E, N):
+    """(|v_d| m/s, D m^2/s, alpha - eta 1/m) of electrons at |E| (V/m) and N (m^-3)."""
+    from ..chemistry import air
+
+    if mechanism == "air_analytic":
+        c = air.analytic_air(E, N)
+        return c.drift_velocity, c.diffusion, c.alpha - c.eta
+    c = air.morrow_lowke(E, N)
+    return c.drift_velocity, c.diffusion, c.alpha - c.eta
+
+
+@dataclass(frozen=True)
+class LeadingEdge:
+    """Linear leading-edge data at the applied field E+ [V/m]: v_d, D, nu = (alpha - eta) v_d,
+    v* = v_d + 2 sqrt(D nu), lambda* = sqrt(nu / D) (from the package's coefficients), and the
+    electron density behind a negative front n_behind = eps0 / e int_0^E+ (alpha - eta) dE
+    [m^-3] (Ebert, van Saarloos and Caroli 1997, D -> 0)."""
+
+    mechanism: str
+    field: float
+    gas_density: float
+
+    def __call__(self, scene=None, t=None):  # doubles as the scene's reference(scene, t)
+        v, D, a_eff = _coefficients(self.mechanism, self.field, self.gas_density)
+        v, D, nu = float(v), float(D), float(a_eff * v)
+        Eg = np.linspace(0.0, self.field, 4001)[1:]
+        _, _, ag = _coefficients(self.mechanism, Eg, self.gas_density)
+        n_minus = units.EPS0 / units.ELEMENTARY_CHARGE * float(np.trapezoid(np.asarray(ag), Eg))
+        out = {"drift_velocity": abs(v), "diffusion": D, "nu_eff": nu, "n_behind": n_minus}
+        if nu > 0:
+            out["v_star"] = abs(v) + 2.0 * math.sqrt(D * nu)
+            out["lambda_star"] = math.sqrt(nu / D)
+        if t is not None and nu > 0 and t > 0:
+            out["velocity"] = out["v_star"] - 1.5 / (out["lambda_star"] * t)
+        return out
+
+
+def leading_edge(mechanism: str, field: float, gas_density: float) -> dict:
+    """v_d, D, nu_eff, v_star, lambda_star of the leading edge (see :class:`LeadingEdge`)."""
+    return LeadingEdge(mechanism, float(field), float(gas_density))()
+
+
+def _check_choice(name, value, allowed):
+    from ..validate import ConfigError
+
+    if value not in allowed:
+        raise ConfigError(f"planar-front {name}: got {value!r}; expected one of {list(allowed)}")
+    return value
+
+
+def _mechanism(name: str):
+    from ..chemistry import get_mechanism
+    from ..validate import ConfigError
+
+    mech = get_mechanism(name)
+    missing = [s for s in SPECIES if s not in mech.species_names]
+    if missing:
+        raise ConfigError(f"planar-front mechanism: {name!r} lacks the scene's species {missing} "
+                          f"(the scene carries {list(SPECIES)})")
+    rx = [r.name for r in mech.restrict(SPECIES).reactions]
+    if not any("ioniz" in r for r in rx):
+        raise ConfigError(f"planar-front mechanism: {name!r} has no ionisation reaction among "
+                          f"the species {list(SPECIES)} (reactions: {rx})")
+    return mech
+
+
+@register("planar-front")
+def planar_front(*, field: float = 1e7, mechanism: str = "air_analytic",
+                 polarity: str = "negative", particles_per_efold: float = 2.0,
+                 t_end: float = 0.0, seed_width: float = 0.0, seed_peak: float = 0.0,
+                 background: float = 0.0, coupling: str = "conservative",
+                 seed: int = 0) -> Scene:
+    """Planar ionisation front in air (1-D slab, space charge): negative fronts at the pulled
+    speed v* = mu E+ + 2 sqrt(D mu E+ alpha_eff); observable front_position."""
+    from ..chemistry.air import N0_MORROW_LOWKE, N1_ANALYTIC
+    from ..validate import ConfigError
+
+    fld = float(field)
+    if not (math.isfinite(fld) and fld > 0):
+        raise ConfigError(f"planar-front field: got {field!r}; expected a finite field > 0 V/m "
+                          "(the field ahead of the front)")
+    _check_choice("mechanism", mechanism, MECHANISMS)
+    _check_choice("polarity", polarity, POLARITIES)
+    ppe = float(particles_per_efold)
+    if not (math.isfinite(ppe) and ppe > 0):
+        raise ConfigError(f"planar-front particles_per_efold: got {particles_per_efold!r}; "
+                          "expected a number > 0")
+    mech = _mechanism(mechanism)
+    N = N1_ANALYTIC if mechanism == "air_analytic" else N0_MORROW_LOWKE
+    edge = leading_edge(mechanism, fld, N)
+    if edge["nu_eff"] <= 0:
+        raise ConfigError(f"planar-front field: {fld!r} V/m is below the breakdown field of "
+                          f"{mechanism!r} (alpha <= eta): no front")
+    lam, vs, vd = edge["lambda_star"], edge["v_star"], edge["drift_velocity"]
+    spacing = 1.0 / (lam * ppe)
+    tau = 1.0 / edge["nu_eff"]
+    T = float(t_end) if t_end else 60.0 * tau
+    w = float(seed_width) if seed_width else 2.0 / lam
+    # density behind a negative front, eps0/e int_0^E+ alpha_eff dE (Ebert et al. 1997)
+    peak = float(seed_peak) if seed_peak else 0.3 * edge["n_behind"]
+    bg = float(background) if background else (0.0 if polarity == "negative" else 1e-4 * peak)
+    margin = 40.0 / lam  # leading-edge room ahead of the front: e^-40 at the last sheet
+    x_seed = 8.0 * w
+    if polarity == "negative":
+        e_region = (x_seed - 6.0 * w, x_seed + (vs - vd) * T + margin)
+        ion_hi = e_region[1] + vd * T + margin
+    else:
+        front_reach = x_seed + 4.0 * vd * T + margin  # positive fronts: no closed-form speed
+        e_region = (x_seed - 6.0 * w, front_reach + vd * T)
+        ion_hi = e_region[1]
+    ion_region = (e_region[0], ion_hi)
+    dom = ((ion_region[0] - 4.0 * spacing, ion_region[1] + 4.0 * spacing),)
+    sign = -1.0 if polarity == "negative" else 1.0
+    model = "air_analytic" if mechanism == "air_analytic" else "morrow_lowke"
+    electron = ParticleSpecies("e", -1, units.ELECTRON_MASS,
+                               Transport(motion="drift", mobility=model, diffusion=model))
+    pos_ion = ParticleSpecies("M+", +1, 28.85 * units.AMU, Transport(motion="immobile"))
+    neg_ion = ParticleSpecies("M-", -1, 32.0 * units.AMU, Transport(motion="immobile"))
+    init = FrontSeed(spacing, x_seed, w, peak, bg, e_region, ion_region)
+    n_obs = 1
+    return Scene(
+        name="planar-front", geometry="1d", domain=dom, species=(electron, pos_ion, neg_ion),
+        initial=init, external=ExternalField.uniform((sign * fld,)), space_charge=True,
+        chemistry=mech, gas=Gas(number_density=N),
+        solver=Solver(field_kernel=None, chemistry_method="exponential", chemistry_substeps=1,
+                      chemistry_coupling=coupling, limit_chemistry=False,
+                      safety=Safety(cfl=0.5, diffusion=0.2)),
+        t_end=T, observe_every=10 * n_obs, chunk_steps=200, seed=seed,
+        reference=LeadingEdge(mechanism, fld, N), observers=(FrontPosition(),),
+        description=f"Planar {polarity} ionisation front in air ({mechanism}), E+ = {fld:g} V/m.",
+    )
