@@ -81,7 +81,7 @@ FIELD_METHODS = ("direct", "tree", "auto")
 FIELD_KERNELS = (None, "plummer", "cubic", "wendland_c2")
 TRANSPORT_INTEGRATORS = ("euler", "midpoint")
 DRIFT_SCHEMES = ("explicit", "semi_implicit")
-CHEMISTRY_COUPLINGS = ("conservative", "local")
+CHEMISTRY_COUPLINGS = ("conservative", "local", "kernel_local")
 #: names of the time-step limiters, in the order their index is recorded (StepInfo.limiter)
 LIMITERS = ("cfl", "acceleration", "dielectric", "diffusion", "chemistry", "dt_max", "t_end", "fixed",
             "fallback")
@@ -317,7 +317,10 @@ class Solver:
     normalised weights -- kernel weights for products, kernel x count for consumed reactants --
     so every species change of an event adds up exactly and a charge-conserving mechanism
     conserves the total charge to round-off; an event with no carrier of a needed species within
-    the support is not made); limit_chemistry: include the chemistry time-step limit;
+    the support is not made); "kernel_local": as "conservative", but the weights are the
+    host particle's own kernel W(|x_k - x_l|, h_k), so a reaction's products land within its
+    host's support (not in the product particles' supports); limit_chemistry: include the
+    chemistry time-step limit;
     smoothing: the paper's SPH smoothing of velocity and field;
     dt_fixed: a fixed time step [s] (no limiters; used for gradients and stability studies);
     dt_max: an upper bound [s]; safety: :class:`Safety`; tree_capacity: static interaction-list

@@ -631,6 +631,8 @@ def chemistry_stage(scene: Scene, state: State, env: Env, params, dt):
         own_old = jnp.take_along_axis(dens, state.species[:, None], axis=1)[:, 0]
         own_new = jnp.take_along_axis(new, state.species[:, None], axis=1)[:, 0]
         dc = jnp.where(state.alive, (own_new - own_old) * env.volume, 0.0)
+    elif sv.chemistry_coupling == "kernel_local":
+        dc = _conservative_changes(scene, mech, state, env, amounts, host_kernel=True)
     else:
         dc = _conservative_changes(scene, mech, state, env, amounts)
     tab = _tables(scene, state, params)
@@ -655,12 +657,49 @@ def _reaction_hosts(mech) -> tuple:
     return tuple(hosts)
 
 
-def _conservative_changes(scene, mech, state, env, amounts):
+def _host_kernel_sums(scene, state, env):
+    """(gather, scatter) for the "kernel_local" coupling: weights w_kl = W(|x_k - x_l|, h_k) of
+    the host k's own kernel (no self pair). gather(vals, mask_l) (N, m): sum over species-mask
+    particles l of w_kl vals_l at every k; scatter(coef, mask_k) (N, m): sum over hosts k in the
+    mask of coef_k w_kl at every l (the exact transpose, so totals are kept to round-off)."""
+    from .geometry import kernel_dim
+    from .kernels import get_kernel
+
+    if scene.geometry == "axisym":
+        raise ValueError("Solver.chemistry_coupling: 'kernel_local' is not available in axisym "
+                         "(rings); use 'conservative'")
+    pairs = _pairs(env.nbrs)
+    n = state.positions.shape[0]
+    K = get_kernel(scene.solver.sph_kernel)
+    a = jnp.clip(pairs[0], 0, n - 1).astype(jnp.int32)
+    b = jnp.clip(pairs[1], 0, n - 1).astype(jnp.int32)
+    valid = (pairs[0] < n) & (pairs[1] < n) & (pairs[0] >= 0) & (pairs[1] >= 0)
+    valid = valid & state.alive[a] & state.alive[b]
+    r = _norm(state.positions[a] - state.positions[b])
+    w = jnp.where(valid, K.w(r, state.h[a], kernel_dim(scene.geometry)), 0.0)
+    seg_a = jnp.where(valid, a, n)
+    seg_b = jnp.where(valid, b, n)
+
+    def gather(vals, mask_l):
+        wl = jnp.where(mask_l[b], w, 0.0)
+        return jax.ops.segment_sum(wl[:, None] * vals[b], seg_a, num_segments=n)
+
+    def scatter(coef, mask_k):
+        wk = jnp.where(mask_k[a], w, 0.0)
+        return jax.ops.segment_sum(wk[:, None] * coef[a], seg_b, num_segments=n)
+
+    return gather, scatter
+
+
+def _conservative_changes(scene, mech, state, env, amounts, host_kernel=False):
     """Count changes (N,) from per-reaction amounts xi (N, R) m^-3, each reaction counted once
     at its host species' particles and scattered onto the other species with normalised kernel
-    weights (see jaxspark.scene.Solver.chemistry_coupling)."""
+    weights (see jaxspark.scene.Solver.chemistry_coupling); ``host_kernel``: the weights are
+    the host's own kernel W(|x_k - x_l|, h_k), so products stay within the host's support."""
     sph = _sph()
     pairs = _pairs(env.nbrs)
+    if host_kernel:
+        gather, scatter = _host_kernel_sums(scene, state, env)
     nu = np.asarray(mech.stoichiometry)  # (S, R)
     hosts = _reaction_hosts(mech)
     S, R = nu.shape
@@ -678,7 +717,10 @@ def _conservative_changes(scene, mech, state, env, amounts):
             continue
         vals = jnp.stack([jnp.ones_like(c), jnp.abs(c)], axis=-1)
         vals = jnp.where(masks[s][:, None], vals, 0.0)
-        norms[s] = sph.interpolate(vals, state.positions, state.h, ones, pairs, mask=masks[s], **kw)
+        if host_kernel:
+            norms[s] = gather(vals, masks[s])
+        else:
+            norms[s] = sph.interpolate(vals, state.positions, state.h, ones, pairs, mask=masks[s], **kw)
     # an event needs a carrier of every other species it changes
     feasible = jnp.ones_like(ev, dtype=bool)
     for j in range(R):
@@ -712,7 +754,10 @@ def _conservative_changes(scene, mech, state, env, amounts):
             a_c = jnp.where(nk[:, 1] > 0, cons / jnp.where(nk[:, 1] > 0, nk[:, 1], 1.0), 0.0)
             vals = jnp.stack([a_p, a_c], axis=-1)
             vals = jnp.where(masks[hs][:, None], vals, 0.0)
-            got = sph.interpolate(vals, state.positions, state.h, ones, pairs, mask=masks[hs], **kw)
+            if host_kernel:
+                got = scatter(vals, masks[hs])
+            else:
+                got = sph.interpolate(vals, state.positions, state.h, ones, pairs, mask=masks[hs], **kw)
             # the interpolation at l sums V_k vals_k W_lk over hosts k: a gather that is the
             # transpose of the normalised scatter, so sum_l of what arrives equals what left
             recv = got[:, 0] + jnp.abs(c) * got[:, 1]

@@ -187,7 +187,7 @@ def _mechanism(name: str):
 def planar_front(*, field: float = 1e7, mechanism: str = "air_analytic",
                  polarity: str = "negative", particles_per_efold: float = 2.0,
                  t_end: float = 0.0, seed_width: float = 0.0, seed_peak: float = 0.0,
-                 background: float = 0.0, coupling: str = "conservative",
+                 background: float = 0.0, coupling: str = "kernel_local",
                  seed: int = 0) -> Scene:
     """Planar ionisation front in air (1-D slab, space charge): negative fronts at the pulled
     speed v* = mu E+ + 2 sqrt(D mu E+ alpha_eff); observable front_position."""
@@ -213,11 +213,13 @@ def planar_front(*, field: float = 1e7, mechanism: str = "air_analytic",
     lam, vs, vd = edge["lambda_star"], edge["v_star"], edge["drift_velocity"]
     spacing = 1.0 / (lam * ppe)
     tau = 1.0 / edge["nu_eff"]
-    T = float(t_end) if t_end else 60.0 * tau
+    # negative: 60 growth times (relaxation term ~1 % of v*); positive: 20, so that the
+    # background ahead, grown by e^(nu t), stays far below the front's density
+    T = float(t_end) if t_end else (60.0 if polarity == "negative" else 20.0) * tau
     w = float(seed_width) if seed_width else 2.0 / lam
     # density behind a negative front, eps0/e int_0^E+ alpha_eff dE (Ebert et al. 1997)
     peak = float(seed_peak) if seed_peak else 0.3 * edge["n_behind"]
-    bg = float(background) if background else (0.0 if polarity == "negative" else 1e-4 * peak)
+    bg = float(background) if background else (0.0 if polarity == "negative" else 1e-12 * peak)
     margin = 40.0 / lam  # leading-edge room ahead of the front: e^-40 at the last sheet
     x_seed = 8.0 * w
     if polarity == "negative":

@@ -1,0 +1,167 @@
+"""Planar-front speed against particles per e-fold of the leading edge (issue 19).
+
+Negative fronts (analytic air, E+ = ``--field``): for each ``--ppe`` (particles per e-fold,
+1 / (lambda* spacing)) run the ``planar-front`` scene to its t_end and fit the front position
+over the second half of the run to x0 + v t - (3 / (2 lambda*)) ln t (the Ebert-van Saarloos
+relaxation), giving the corrected speed v against v* = v_d + 2 sqrt(D nu). Positive fronts
+(``--positive-ppe``): the late speed (straight-line fit over the last half). Records wall time,
+steps and particle numbers per run (on a shared machine: noisy), front profiles (n_e, n_+, E
+against x) at several times of the scene's default run, and writes docs/benchmarks/fronts.json,
+docs/figures/front_speed_convergence.png and docs/figures/front_profiles.png.
+
+    python scripts/front_convergence.py [--field 1e7] [--ppe 0.75 1 1.5 2 3 4]
+        [--positive-ppe 1 2 3] [--replot]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import jaxspark  # noqa: E402
+import jaxspark.scenes  # noqa: E402
+from jaxspark.scenes.planar_front import front_density  # noqa: E402
+from jaxspark.step import make_step  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+JSON = os.path.join(ROOT, "docs", "benchmarks", "fronts.json")
+FIG_SPEED = os.path.join(ROOT, "docs", "figures", "front_speed_convergence.png")
+FIG_PROFILES = os.path.join(ROOT, "docs", "figures", "front_profiles.png")
+
+
+def _profile(scene, state):
+    st = make_step(scene)
+    env = st.environment(state, scene.default_params(), st.neighbors(state))
+    out = {"time": float(state.time)}
+    for name, sp in (("n_e", 0), ("n_plus", 1)):
+        xs, n, ok = front_density(state, sp, scene.solver.sph_kernel)
+        ok = np.asarray(ok)
+        out[name] = {"x": np.asarray(xs)[ok].tolist(), "n": np.asarray(n)[ok].tolist()}
+    x = np.asarray(state.positions[:, 0])
+    o = np.argsort(x)
+    out["E"] = {"x": x[o].tolist(), "E": np.abs(np.asarray(env.E[:, 0]))[o].tolist()}
+    return out
+
+
+def run(field, ppe, polarity="negative", profiles=0):
+    scene = jaxspark.scenes.get("planar-front", field=field, particles_per_efold=ppe,
+                                polarity=polarity)
+    ref = scene.analytic(None)
+    t0 = time.perf_counter()
+    rows, snaps = [], []
+    marks = list(np.linspace(0, scene.t_end, profiles + 1)[1:]) if profiles else []
+    state = None
+    for chunk in jaxspark.iterate(scene):
+        rows.append({k: np.asarray(chunk.observables[k]) for k in ("time", "front_position")})
+        state = chunk.state
+        if marks and float(state.time) >= marks[0] * (1 - 1e-9):
+            marks.pop(0)
+            snaps.append(state)
+    wall = time.perf_counter() - t0
+    t = np.concatenate([r["time"] for r in rows]).astype(float)
+    x = np.concatenate([r["front_position"] for r in rows]).astype(float)
+    m = t > 0.5 * t[-1]
+    A = np.stack([np.ones(m.sum()), t[m]], axis=1)
+    v_plain = float(np.linalg.lstsq(A, x[m], rcond=None)[0][1])
+    out = {"ppe": ppe, "polarity": polarity, "field": field, "n_particles": int(state.alive.size),
+           "spacing_m": float(scene.initial.spacing), "steps": int(state.step), "t_end": scene.t_end,
+           "wall_s": wall, "v_late_fit": v_plain, "time": t.tolist(), "front_position": x.tolist()}
+    if polarity == "negative":
+        lam = ref["lambda_star"]
+        v = float(np.linalg.lstsq(A, x[m] + 1.5 / lam * np.log(t[m]), rcond=None)[0][1])
+        out.update(v_corrected=v, v_star=ref["v_star"], rel_error=v / ref["v_star"] - 1)
+    profs = [_profile(scene, s) for s in snaps]
+    return out, profs, ref
+
+
+def plot(data):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    neg = [r for r in data["runs"] if r["polarity"] == "negative"]
+    if neg:
+        vs = neg[0]["v_star"]
+        ax[0].plot([r["ppe"] for r in neg], [r["v_corrected"] for r in neg], "o-",
+                   label="measured (relaxation-corrected)")
+        ax[0].axhline(vs, color="k", ls="--", label=f"v* = {vs:.4g} m/s")
+        ax[0].axhspan(0.99 * vs, 1.01 * vs, color="0.85", label="v* +- 1 %")
+        ax[0].set_xlabel("particles per e-fold of the leading edge (1 / lambda* dx)")
+        ax[0].set_ylabel("front speed (m/s)")
+        ax[0].set_title(f"negative front, E+ = {neg[0]['field']:.3g} V/m")
+        ax[0].legend(fontsize=8)
+    pos = [r for r in data["runs"] if r["polarity"] == "positive"]
+    if pos:
+        ax[1].plot([r["ppe"] for r in pos], [r["v_late_fit"] for r in pos], "s-")
+        ax[1].set_xlabel("particles per e-fold (lambda* of the negative front at the same E)")
+        ax[1].set_ylabel("late front speed (m/s)")
+        ax[1].set_title(f"positive front into background ionisation, E = {pos[0]['field']:.3g} V/m")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(FIG_SPEED), exist_ok=True)
+    fig.savefig(FIG_SPEED, dpi=110)
+    profs = data.get("profiles") or []
+    if profs:
+        fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+        for p in profs:
+            lab = f"t = {p['time'] * 1e9:.2f} ns"
+            line, = ax[0].semilogy(np.array(p["n_e"]["x"]) * 1e3, p["n_e"]["n"], label=lab + " n_e")
+            ax[0].semilogy(np.array(p["n_plus"]["x"]) * 1e3, p["n_plus"]["n"], ls=":",
+                           color=line.get_color())
+            ax[1].plot(np.array(p["E"]["x"]) * 1e3, np.array(p["E"]["E"]) / 1e6, color=line.get_color())
+        ax[0].set_ylim(1e10, None)
+        ax[0].set_ylabel("density (m^-3): n_e solid, n_+ dotted")
+        ax[0].legend(fontsize=7)
+        ax[1].set_ylabel("|E| (MV/m)")
+        ax[1].set_xlabel("x (mm)")
+        fig.tight_layout()
+        fig.savefig(FIG_PROFILES, dpi=110)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--field", type=float, default=1e7)
+    ap.add_argument("--ppe", type=float, nargs="*", default=[0.75, 1.0, 1.5, 2.0, 3.0, 4.0])
+    ap.add_argument("--positive-ppe", type=float, nargs="*", default=[1.0, 2.0, 3.0])
+    ap.add_argument("--profiles", type=int, default=4)
+    ap.add_argument("--replot", action="store_true")
+    a = ap.parse_args()
+    if a.replot:
+        with open(JSON) as f:
+            plot(json.load(f))
+        return
+    default_ppe = jaxspark.scenes.defaults("planar-front")["particles_per_efold"]
+    data = {"machine": f"{platform.node()} ({os.cpu_count()} cpus, shared; timings noisy)",
+            "default_particles_per_efold": default_ppe, "runs": [], "profiles": []}
+    for ppe in a.ppe:
+        r, profs, ref = run(a.field, ppe, profiles=a.profiles if ppe == default_ppe else 0)
+        data["reference"] = ref
+        data["runs"].append(r)
+        if profs:
+            data["profiles"] = profs
+        print(f"negative ppe {ppe}: v = {r['v_corrected']:.5g} m/s ({100 * r['rel_error']:+.2f} % "
+              f"of v*), {r['n_particles']} particles, {r['steps']} steps, {r['wall_s']:.1f} s",
+              flush=True)
+    for ppe in a.positive_ppe:
+        r, _, _ = run(a.field, ppe, polarity="positive")
+        data["runs"].append(r)
+        print(f"positive ppe {ppe}: v = {r['v_late_fit']:.5g} m/s, {r['n_particles']} particles, "
+              f"{r['steps']} steps, {r['wall_s']:.1f} s", flush=True)
+    os.makedirs(os.path.dirname(JSON), exist_ok=True)
+    with open(JSON, "w") as f:
+        json.dump(data, f, indent=1)
+    plot(data)
+
+
+if __name__ == "__main__":
+    main()

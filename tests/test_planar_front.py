@@ -1,0 +1,157 @@
+"""1-D slab geometry (sheets, exact Gauss) and the planar-front scene against the pulled-front
+speed v* = mu E+ + 2 sqrt(D mu E+ alpha_eff(E+)) (Ebert, van Saarloos and Caroli 1997) with the
+relaxation v(t) = v* - 3 / (2 lambda* t), lambda* = sqrt(nu / D) (Ebert and van Saarloos 2000).
+
+Reference coefficients: the analytic air model of Bagheri et al. 2018 written out here with
+numpy (mu = 2.3987 E^-0.26, D = 4.3628e-3 E^0.22, alpha = (1.1944e6 + 4.3666e26 / E^3)
+exp(-2.73e7 / E), eta = 340.75), not through the package.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+import jaxspark
+import jaxspark.scenes
+from jaxspark.field import electric_field
+from jaxspark.validate import ConfigError
+
+EPS0 = 8.8541878128e-12
+
+
+def _air(E):
+    mu = 2.3987 * E**-0.26
+    D = 4.3628e-3 * E**0.22
+    alpha = (1.1944e6 + 4.3666e26 / E**3) * np.exp(-2.73e7 / E)
+    return mu, D, alpha - 340.75
+
+
+def _pulled(E):
+    """(v*, lambda*) of the leading edge: n ~ exp(-lam (x - v t)) solves the linear equation
+    n_t = D n_xx + v_d n_x + nu n when v = v_d + D lam + nu / lam; the selected (minimal) speed
+    is at lam* = sqrt(nu / D), v* = v_d + 2 sqrt(D nu)."""
+    mu, D, a = _air(E)
+    vd = mu * E
+    nu = a * vd
+    return vd + 2.0 * math.sqrt(D * nu), math.sqrt(nu / D)
+
+
+# ---------------------------------------------------------------------------------------------
+def test_slab_field_is_gauss():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.0, 1e-3, (40, 1))
+    sig = rng.normal(size=40) * 1e-6
+    E = np.asarray(electric_field(x, sig, geometry="1d"))[:, 0]
+    want = [(sig[x[:, 0] < xk].sum() - sig[x[:, 0] > xk].sum()) / (2 * EPS0) for xk in x[:, 0]]
+    np.testing.assert_allclose(E, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+    # a smeared sheet is a bare sheet beyond its support
+    xs = np.arange(10.0)[:, None] * 1e-4
+    E2 = np.asarray(electric_field(xs, sig[:10], geometry="1d", kernel="cubic", h=2e-5))
+    E1 = np.asarray(electric_field(xs, sig[:10], geometry="1d"))
+    np.testing.assert_allclose(E2, E1, rtol=1e-12, atol=1e-9)
+
+
+def test_smeared_sheet_profile_is_the_kernel_integral():
+    from jaxspark.field.slab import sheet_profile
+
+    def w1(u):  # cubic M4 spline in 1-D, support 2, sigma_1 = 2/3 (Monaghan 1992)
+        q = abs(u)
+        return 2 / 3 * ((1 - 1.5 * q**2 + 0.75 * q**3) if q < 1 else 0.25 * max(2 - q, 0) ** 3)
+
+    u = np.array([-2.5, -1.3, -0.4, 0.0, 0.2, 0.9, 1.7, 3.0])
+    want = [quad(w1, -10, v, points=[-2, -1, 0, 1, 2])[0] * 2 - 1 for v in u]
+    np.testing.assert_allclose(np.asarray(sheet_profile(u, "cubic")), want, atol=1e-12)
+
+
+def test_planar_front_bad_input():
+    with pytest.raises(ConfigError, match="mechanism"):
+        jaxspark.scenes.get("planar-front", mechanism="air_tabulated")
+    with pytest.raises(ConfigError, match="polarity"):
+        jaxspark.scenes.get("planar-front", polarity="sideways")
+    with pytest.raises(ConfigError, match="field"):
+        jaxspark.scenes.get("planar-front", field=float("nan"))
+    with pytest.raises(ConfigError, match="field"):
+        jaxspark.scenes.get("planar-front", field=1e6)  # below breakdown: alpha < eta
+
+
+def test_planar_front_reference_matches_independent_formula():
+    for E in (5e6, 1e7):
+        ref = jaxspark.scenes.get("planar-front", field=E).analytic(1e-9)
+        vs, lam = _pulled(E)
+        assert ref["v_star"] == pytest.approx(vs, rel=1e-9)
+        assert ref["lambda_star"] == pytest.approx(lam, rel=1e-9)
+
+
+def _front_speed(E, ppe, t_end):
+    """(corrected speed, v*, result): least squares of x_f(t) + (3 / (2 lam*)) ln t = x0 + v t
+    over the second half of the run."""
+    scene = jaxspark.scenes.get("planar-front", field=E, particles_per_efold=ppe, t_end=t_end)
+    res = jaxspark.simulate(scene)
+    t = np.asarray(res.observables["time"], float)
+    x = np.asarray(res.observables["front_position"], float)
+    vs, lam = _pulled(E)
+    m = t > 0.5 * t[-1]
+    A = np.stack([np.ones(m.sum()), t[m]], axis=1)
+    v = np.linalg.lstsq(A, x[m] + 1.5 / lam * np.log(t[m]), rcond=None)[0][1]
+    return v, vs, res
+
+
+def test_negative_front_speed_small():
+    """Small and short (20 growth times at 15 MV/m): within 4 % of v*; charge conserved."""
+    E = 1.5e7
+    mu, D, a = _air(E)
+    v, vs, res = _front_speed(E, 1.5, 20.0 / (a * mu * E))
+    assert abs(v / vs - 1) < 0.04, (v, vs)
+    q = np.asarray(res.observables["net_charge"], float)
+    qs = np.abs(np.asarray(res.observables["charge"], float)).max()
+    assert np.abs(q).max() < 1e-12 * qs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("E", [5e6, 1e7])
+def test_negative_front_speed_two_percent(E):
+    mu, D, a = _air(E)
+    v, vs, _ = _front_speed(E, 3.0, 60.0 / (a * mu * E))
+    assert abs(v / vs - 1) < 0.02, (v, vs)
+
+
+@pytest.mark.parametrize("coupling", ["kernel_local", "conservative"])
+def test_reaction_products_stay_in_host_support(coupling):
+    """One ionising electron sheet k (off the ion lattice, h_k < the ions' h): with
+    "kernel_local" its M+ products land within its own support (2 h_k for the cubic kernel)
+    and their centroid within h_k of it; "conservative" (the ions' kernels) reaches beyond.
+    Counts close to round-off in both."""
+    from jaxspark.step import chemistry_stage, make_step
+
+    scene = jaxspark.scenes.get("planar-front", coupling=coupling)
+    st = scene.initial_state()
+    sp = np.asarray(st.species)
+    x = np.asarray(st.positions[:, 0]).copy()
+    h = np.asarray(st.h).copy()
+    c = np.asarray(st.counts).copy()
+    e = np.flatnonzero(sp == 0)
+    k = e[len(e) // 2]
+    x[k] += 0.37 * scene.initial.spacing
+    h[sp != 0] *= 2.5  # ion kernels wider than the host's
+    c[e] = 1e-200
+    c[k] = 1e10
+    st = st._replace(positions=st.positions.at[:, 0].set(x), h=st.h.at[:].set(h),
+                     counts=st.counts.at[:].set(c))
+    stepper = make_step(scene)
+    params = scene.default_params()
+    env = stepper.environment(st, params, stepper.neighbors(st))
+    new, _ = chemistry_stage(scene, st, env, params, 1e-12)
+    dc = np.asarray(new.counts) - c
+    ions = sp == 1
+    made = dc[ions]
+    # e + M -> 2e + M+ and e + O2 -> M-: M+ made = the electron's change + the M- made
+    assert dc[k] > 0 and made.sum() == pytest.approx(dc[k] + dc[sp == 2].sum(), rel=1e-12)
+    far = np.abs(x[ions] - x[k])
+    reach = far[np.abs(made) > 1e-9 * made.sum()].max()
+    centroid = abs((made * x[ions]).sum() / made.sum() - x[k])
+    if coupling == "kernel_local":
+        assert reach <= 2.0 * h[k] and centroid <= h[k]
+    else:
+        assert reach > 2.0 * h[k]
