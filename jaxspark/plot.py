@@ -279,6 +279,8 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
     os.makedirs(out_dir, exist_ok=True)
     d = run_data(traj, frame)
     written = []
+    if d["geometry"] == "1d":
+        return _plot_slab_run(traj, d, out_dir)
     z_tip = d["tip"]["z"] if d["tip"] is not None else 0.0
     if d["geometry"] == "axisym":
         window = None if d["tip"] is not None else _extent(d)
@@ -307,6 +309,31 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
             path = os.path.join(os.fspath(out_dir), "observables.png")
             fig.savefig(path)
             written.append(path)
+    return written
+
+
+def _plot_slab_run(traj, d: dict, out_dir) -> list[str]:
+    """geometry "1d": counts per sheet (m^-2) of every species against x, and the observables."""
+    import matplotlib.pyplot as plt
+
+    x = np.asarray(d["positions"], float)[:, 0]
+    c = np.abs(np.asarray(d["counts"], float))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for s in np.unique(d["species"]):
+        m = d["alive"] & (d["species"] == s) & (c > 0)
+        o = np.argsort(x[m])
+        ax.semilogy(x[m][o], c[m][o], ".-", ms=2, lw=0.6, label=f"species {int(s)}")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("|counts| per sheet (m^-2)")
+    ax.set_title(f"sheets, t = {d['time']:.3g} s")
+    ax.legend(fontsize=8)
+    written = [os.path.join(os.fspath(out_dir), "fig3_particles.png")]
+    fig.savefig(written[0])
+    if traj.observables:
+        fig = plot_observables(traj.observables)
+        if fig is not None:
+            written.append(os.path.join(os.fspath(out_dir), "observables.png"))
+            fig.savefig(written[-1])
     return written
 
 

@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 import jaxspark  # noqa: E402
 import jaxspark.scenes  # noqa: E402
 from jaxspark.scenes.planar_front import front_density  # noqa: E402
+from jaxspark.run import iterate  # noqa: E402
 from jaxspark.step import make_step  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -60,7 +61,7 @@ def run(field, ppe, polarity="negative", profiles=0):
     rows, snaps = [], []
     marks = list(np.linspace(0, scene.t_end, profiles + 1)[1:]) if profiles else []
     state = None
-    for chunk in jaxspark.iterate(scene):
+    for chunk in iterate(scene):
         rows.append({k: np.asarray(chunk.observables[k]) for k in ("time", "front_position")})
         state = chunk.state
         if marks and float(state.time) >= marks[0] * (1 - 1e-9):

@@ -113,7 +113,7 @@ def test_negative_front_speed_small():
 @pytest.mark.parametrize("E", [5e6, 1e7])
 def test_negative_front_speed_two_percent(E):
     mu, D, a = _air(E)
-    v, vs, _ = _front_speed(E, 3.0, 60.0 / (a * mu * E))
+    v, vs, _ = _front_speed(E, 2.0, 60.0 / (a * mu * E))
     assert abs(v / vs - 1) < 0.02, (v, vs)
 
 
