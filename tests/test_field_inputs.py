@@ -33,7 +33,9 @@ def test_wrong_charges_shape():
 
 
 def test_unknown_geometry():
-    with pytest.raises(ValueError, match="geometry: unknown value '1d'"):
+    with pytest.raises(ValueError, match="geometry: unknown value '4d'"):
+        electric_field(X, Q, geometry="4d")
+    with pytest.raises(ValueError, match=r"expected shape \(N, 1\) of \(x,\) for geometry '1d'"):
         electric_field(X, Q, geometry="1d")
 
 
