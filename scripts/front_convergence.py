@@ -10,7 +10,7 @@ against x) at several times of the scene's default run, and writes docs/benchmar
 docs/figures/front_speed_convergence.png and docs/figures/front_profiles.png.
 
     python scripts/front_convergence.py [--field 1e7] [--ppe 0.75 1 1.5 2 3 4]
-        [--positive-ppe 1 2 3] [--replot]
+        [--positive-ppe 1 2 3] [--merge] [--replot]
 """
 
 from __future__ import annotations
@@ -136,6 +136,8 @@ def main():
     ap.add_argument("--positive-ppe", type=float, nargs="*", default=[1.0, 2.0, 3.0])
     ap.add_argument("--profiles", type=int, default=4)
     ap.add_argument("--replot", action="store_true")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the runs already in the json (same ppe and polarity replaced)")
     a = ap.parse_args()
     if a.replot:
         with open(JSON) as f:
@@ -144,23 +146,31 @@ def main():
     default_ppe = jaxspark.scenes.defaults("planar-front")["particles_per_efold"]
     data = {"machine": f"{platform.node()} ({os.cpu_count()} cpus, shared; timings noisy)",
             "default_particles_per_efold": default_ppe, "runs": [], "profiles": []}
+    if a.merge and os.path.exists(JSON):
+        with open(JSON) as f:
+            data = {**data, **json.load(f)}
+
+    def save(r):
+        data["runs"] = [q for q in data["runs"]
+                        if (q["ppe"], q["polarity"]) != (r["ppe"], r["polarity"])] + [r]
+        data["runs"].sort(key=lambda q: (q["polarity"], q["ppe"]))
+        os.makedirs(os.path.dirname(JSON), exist_ok=True)
+        with open(JSON, "w") as f:
+            json.dump(data, f, indent=1)
     for ppe in a.ppe:
         r, profs, ref = run(a.field, ppe, profiles=a.profiles if ppe == default_ppe else 0)
         data["reference"] = ref
-        data["runs"].append(r)
         if profs:
             data["profiles"] = profs
+        save(r)
         print(f"negative ppe {ppe}: v = {r['v_corrected']:.5g} m/s ({100 * r['rel_error']:+.2f} % "
               f"of v*), {r['n_particles']} particles, {r['steps']} steps, {r['wall_s']:.1f} s",
               flush=True)
     for ppe in a.positive_ppe:
         r, _, _ = run(a.field, ppe, polarity="positive")
-        data["runs"].append(r)
+        save(r)
         print(f"positive ppe {ppe}: v = {r['v_late_fit']:.5g} m/s, {r['n_particles']} particles, "
               f"{r['steps']} steps, {r['wall_s']:.1f} s", flush=True)
-    os.makedirs(os.path.dirname(JSON), exist_ok=True)
-    with open(JSON, "w") as f:
-        json.dump(data, f, indent=1)
     plot(data)
 
 
