@@ -105,9 +105,9 @@ def plot(data):
     pos = [r for r in data["runs"] if r["polarity"] == "positive"]
     if pos:
         ax[1].plot([r["ppe"] for r in pos], [r["v_late_fit"] for r in pos], "s-")
-        ax[1].set_xlabel("particles per e-fold (lambda* of the negative front at the same E)")
+        ax[1].set_xlabel("particles per e-fold (lambda* of a negative front at this E)")
         ax[1].set_ylabel("late front speed (m/s)")
-        ax[1].set_title(f"positive front into background ionisation, E = {pos[0]['field']:.3g} V/m")
+        ax[1].set_title(f"positive front (background ionisation), E = {pos[0]['field']:.3g} V/m", fontsize=10)
     fig.tight_layout()
     os.makedirs(os.path.dirname(FIG_SPEED), exist_ok=True)
     fig.savefig(FIG_SPEED, dpi=110)
