@@ -155,3 +155,20 @@ def test_reaction_products_stay_in_host_support(coupling):
         assert reach <= 2.0 * h[k] and centroid <= h[k]
     else:
         assert reach > 2.0 * h[k]
+
+
+def test_h5md_units_for_sheets(tmp_path):
+    import h5py
+
+    from jaxspark.io import H5MDWriter
+    from jaxspark.state import make_state
+
+    st = make_state(np.array([[0.0], [1e-6]]), [1.0, 2.0], geometry="1d")
+    with H5MDWriter(tmp_path / "s.h5", n_particles=2, geometry="1d", species_names=("e",),
+                    charge_numbers=[-1]) as w:
+        w.append(st)
+    with h5py.File(tmp_path / "s.h5") as f:
+        units = {k: f[f"particles/all/{k}/value"].attrs["unit"] for k in ("charge", "counts")}
+    assert {k: (v.decode() if isinstance(v, bytes) else str(v)) for k, v in units.items()} == {
+        "charge": "C m-2", "counts": "m-2"}
+    assert jaxspark.scenes.get("planar-front").observable_units["front_position"] == "m"
