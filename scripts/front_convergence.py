@@ -106,8 +106,9 @@ def plot(data):
     if pos:
         ax[1].plot([r["ppe"] for r in pos], [r["v_late_fit"] for r in pos], "s-")
         ax[1].set_xlabel("particles per e-fold (lambda* of a negative front at this E)")
-        ax[1].set_ylabel("late front speed (m/s)")
-        ax[1].set_title(f"positive front (background ionisation), E = {pos[0]['field']:.3g} V/m", fontsize=10)
+        ax[1].set_ylabel("late speed of the half-maximum point (m/s)")
+        ax[1].set_title(f"positive set-up, E = {pos[0]['field']:.3g} V/m (no forward front yet)",
+                        fontsize=10)
     fig.tight_layout()
     os.makedirs(os.path.dirname(FIG_SPEED), exist_ok=True)
     fig.savefig(FIG_SPEED, dpi=110)
@@ -120,7 +121,8 @@ def plot(data):
             ax[0].semilogy(np.array(p["n_plus"]["x"]) * 1e3, p["n_plus"]["n"], ls=":",
                            color=line.get_color())
             ax[1].plot(np.array(p["E"]["x"]) * 1e3, np.array(p["E"]["E"]) / 1e6, color=line.get_color())
-        ax[0].set_ylim(1e10, None)
+        top = max(max(p["n_e"]["n"]) for p in profs)
+        ax[0].set_ylim(1e10, 10 * top)
         ax[0].set_ylabel("density (m^-3): n_e solid, n_+ dotted")
         ax[0].legend(fontsize=7)
         ax[1].set_ylabel("|E| (MV/m)")
@@ -151,6 +153,12 @@ def main():
             data = {**data, **json.load(f)}
 
     def save(r):
+        for p in data.get("profiles") or []:
+            for key in ("n_e", "n_plus", "E"):
+                for k2, v in p[key].items():
+                    p[key][k2] = [float(f"{u:.5g}") for u in v]
+        r["time"] = [float(f"{u:.7g}") for u in r["time"]]
+        r["front_position"] = [float(f"{u:.7g}") for u in r["front_position"]]
         data["runs"] = [q for q in data["runs"]
                         if (q["ppe"], q["polarity"]) != (r["ppe"], r["polarity"])] + [r]
         data["runs"].sort(key=lambda q: (q["polarity"], q["ppe"]))
