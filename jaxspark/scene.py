@@ -84,7 +84,7 @@ FIELD_METHODS = ("direct", "tree", "auto")
 FIELD_KERNELS = (None, "plummer", "cubic", "wendland_c2")
 TRANSPORT_INTEGRATORS = ("euler", "midpoint")
 DRIFT_SCHEMES = ("explicit", "semi_implicit")
-CHEMISTRY_COUPLINGS = ("conservative", "local")
+CHEMISTRY_COUPLINGS = ("conservative", "local", "kernel_local")
 #: names of the time-step limiters, in the order their index is recorded (StepInfo.limiter)
 LIMITERS = ("cfl", "acceleration", "dielectric", "diffusion", "chemistry", "dt_max", "t_end", "fixed",
             "fallback")
@@ -316,7 +316,10 @@ class Solver:
     normalised weights -- kernel weights for products, kernel x count for consumed reactants --
     so every species change of an event adds up exactly and a charge-conserving mechanism
     conserves the total charge to round-off; an event with no carrier of a needed species within
-    the support is not made); limit_chemistry: include the chemistry time-step limit;
+    the support is not made); "kernel_local": as "conservative", but the weights are the
+    host particle's own kernel W(|x_k - x_l|, h_k), so a reaction's products land within its
+    host's support (not in the product particles' supports); limit_chemistry: include the
+    chemistry time-step limit;
     smoothing: the paper's SPH smoothing of velocity and field;
     dt_fixed: a fixed time step [s] (no limiters; used for gradients and stability studies);
     dt_max: an upper bound [s]; safety: :class:`Safety`; tree_capacity: static interaction-list
@@ -413,6 +416,8 @@ class Scene:
     callable (scene, t) -> dict of analytic values; t_end [s]: default run length; seed: PRNG
     seed for :meth:`initial_state`; stop: stop criteria (:mod:`jaxspark.stop`) for
     :meth:`make_stop`.
+    observers: scene-specific observables, hashable callables ``ob(scene, state) -> array``
+    with attributes ``name`` and ``unit`` (SI), recorded by jaxspark.run beside the built-in ones.
     """
 
     name: str
@@ -428,6 +433,7 @@ class Scene:
     observe_every: int = 10
     chunk_steps: int = 100
     description: str = ""
+    observers: tuple = ()
     setup: Setup = field(default_factory=Setup)
 
     def __init__(self, name: str, geometry: str, domain: tuple, species: tuple,
@@ -437,7 +443,8 @@ class Scene:
                  solver: Optional[Solver] = None, t_end: Optional[float] = None,
                  observe_every: int = 10, chunk_steps: int = 100, seed: Optional[int] = None,
                  reference: Optional[Callable] = None, description: str = "", *,
-                 setup: Optional[Setup] = None, stop: Optional[tuple] = None):
+                 setup: Optional[Setup] = None, stop: Optional[tuple] = None,
+                 observers: tuple = ()):
         if setup is None:
             setup = Setup()
         elif not isinstance(setup, Setup):
@@ -453,7 +460,8 @@ class Scene:
                      ("space_charge", space_charge), ("energy", energy),
                      ("chemistry", chemistry), ("solver", Solver() if solver is None else solver),
                      ("observe_every", observe_every), ("chunk_steps", chunk_steps),
-                     ("description", description), ("setup", setup)):
+                     ("description", description), ("observers", observers),
+                     ("setup", setup)):
             object.__setattr__(self, k, v)
         self.__post_init__()
 
@@ -555,8 +563,20 @@ class Scene:
         if int(self.chunk_steps) < 1 or int(self.chunk_steps) % int(self.observe_every):
             raise _err("Scene.chunk_steps", self.chunk_steps,
                        f"a positive multiple of observe_every = {self.observe_every}")
+        obs = tuple(self.observers)
+        for ob in obs:
+            if not (callable(ob) and isinstance(getattr(ob, "name", None), str)
+                    and isinstance(getattr(ob, "unit", None), str)):
+                raise _err("Scene.observers", ob, "hashable callables (scene, state) -> array "
+                           "with str attributes name and unit")
+        object.__setattr__(self, "observers", obs)
         if not callable(self.initial):
             raise _err("Scene.initial", self.initial, "a callable (scene, key) -> State")
+        try:
+            hash(self.observers)
+        except TypeError as exc:
+            raise _err("Scene.observers", self.observers,
+                       f"hashable callables (e.g. frozen dataclasses): {exc}") from None
 
     # --- derived static facts ------------------------------------------------------------
     @property
@@ -573,7 +593,7 @@ class Scene:
         """Units of the observables jaxspark.run records."""
         from .run import OBSERVABLE_UNITS
 
-        return dict(OBSERVABLE_UNITS)
+        return {**OBSERVABLE_UNITS, **{ob.name: ob.unit for ob in self.observers}}
 
     @property
     def n_species(self) -> int:
