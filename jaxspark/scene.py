@@ -1,53 +1,24 @@
 """The Scene: a static, hashable description of one simulation (everything but the arrays).
 
-A Scene holds geometry, domain box, species with their transport data, which physics terms are
-on, solver choices, time-step safety factors, the external field, the chemistry mechanism name
-and the initial-condition builder. It is a frozen dataclass (hashable), closed over by
-``jax.jit``: the compiled step contains only the physics the scene asks for. The differentiable
-numbers live in a separate ``params`` pytree (:meth:`Scene.default_params`).
+A Scene holds what the step compiles: geometry, domain box, species with their transport data,
+which physics terms are on (``space_charge``, ``external``, species ``transport.motion`` in
+"drift" | "momentum" | "immobile", diffusion, ``energy``, ``chemistry``, ``solver.smoothing``;
+neighbour lists only when a term needs them), solver choices and time-step safety factors, and
+scene-specific ``observers``. It is a frozen dataclass closed over by ``jax.jit``: the compiled
+step contains only the physics the scene asks for. How a run starts and ends lives in its
+:class:`jaxspark.setup.Setup` (``scene.setup``: initial-condition builder, seed, t_end, analytic
+reference, stop criteria of :mod:`jaxspark.stop`); scenes that differ only there share one
+compiled step (:meth:`Scene.without_setup` is the compile key). The differentiable numbers live
+in a separate ``params`` pytree (:meth:`Scene.default_params`). Units: SI (m, s, V/m, m^-3).
 
-Building a scene (for other modules: this is the contract)::
+    scene = Scene(name="my-scene", geometry="axisym", domain=((0.0, 0.1), (-0.1, 0.1)),
+                  species=(electron,), initial=MyInitial(n=1000),
+                  external=ExternalField.uniform((0.0, -5e6)), t_end=1e-9)
+    state = scene.initial_state(); params = scene.default_params()
+    result = jaxspark.simulate(scene, params, t_end=1e-9, stop=scene.make_stop())
 
-    from jaxspark.scene import Scene, ParticleSpecies, Transport, Gas, ExternalField, Solver, Safety
-
-    electron = ParticleSpecies("e", charge_number=-1, mass=units.m_e,
-                               transport=Transport(motion="drift", mobility=0.0438,
-                                                   diffusion=0.165))
-    scene = Scene(
-        name="my-scene", geometry="axisym",
-        domain=((0.0, 0.1), (-0.1, 0.1)),         # (lo, hi) per coordinate, m; axisym r_lo = 0
-        species=(electron,),
-        initial=MyInitial(n=1000),                 # hashable callable (scene, key) -> State
-        external=ExternalField.uniform((0.0, -5e6)),
-        t_end=1e-9,
-    )
-    state = scene.initial_state()                  # validated State (inside domain, counts ok)
-    params = scene.default_params()                # pytree of differentiable numbers
-    result = jaxspark.simulate(scene, params, t_end=1e-9)
-
-The ``initial`` builder is any hashable callable ``initial(scene, key) -> State``: a frozen
-dataclass with ``__call__`` is the house style (its fields are the scene's initial-condition
-parameters and appear in :meth:`Scene.to_dict`). ``reference`` (optional) is a hashable callable
-``reference(scene, t) -> dict`` giving the analytic answer; :meth:`Scene.analytic` calls it.
-
-Registering a scene: see :mod:`jaxspark.scenes` (``register(name, builder)`` where
-``builder(**overrides) -> Scene`` has keyword defaults; ``get(name, **overrides)``, ``names()``,
-``defaults(name)``).
-
-Physics switches and what they pull into the compiled step:
-
-- ``space_charge``: the particles' own (softened, kernel-smoothed) Coulomb field.
-- ``external``: none | uniform field | point charge (the channel tip).
-- species ``transport.motion``: ``"drift"`` (local-field drift v = sign(q) mu(E) E),
-  ``"momentum"`` (eq. 2 with drag to the gas, exact exponential update), ``"immobile"``.
-- species ``transport.diffusion`` > 0 (or a model name): SPH diffusion of counts (eq. 1).
-- ``energy``: the energy equation (eq. 3) for species temperatures (+ vibrational reservoir, gas
-  heating from ``gas``).
-- ``chemistry``: a mechanism name (jaxspark.chemistry.get_mechanism) or a Mechanism, restricted
-  to the scene's species; ``None`` (or a mechanism without reactions for these species, like
-  ``"net_charge"``) means no chemistry code at all.
-- ``solver.smoothing``: the paper's SPH smoothing of velocity and field.
-Neighbour lists are built only when some term needs them (:attr:`Scene.needs_neighbors`).
+``initial`` is a hashable callable ``(scene, key) -> State``; ``reference`` an optional hashable
+``(scene, t) -> dict``. Registering: :mod:`jaxspark.scenes`. Every switch: docs/internals/scene.md.
 """
 
 from __future__ import annotations
