@@ -190,7 +190,7 @@ def _geometry(positions, h, idx, alive, geometry, kernel, n_phi, **ask):
 # =============================================================================================
 # density, volume, smoothing length
 # =============================================================================================
-def density(positions: Float[Array, "N d"], h: Float[ArrayLike, "#N"], pairs, *,
+def density(positions: Float[Array, "N d"], h: float | Float[ArrayLike, " N"], pairs, *,
             geometry: str = "3d", kernel="cubic", mask: Optional[Bool[ArrayLike, " N"]] = None,
             n_phi: int = 6) -> Float[Array, " N"]:
     """Model-particle number density N_k = sum_j W(r_kj, h_k), self term included.
@@ -208,7 +208,7 @@ def _density(positions, h, idx, alive, *, geometry, kernel, n_phi):
     return eng.density_from(pg)
 
 
-def volume(positions: Float[Array, "N d"], h: Float[ArrayLike, "#N"], pairs, *,
+def volume(positions: Float[Array, "N d"], h: float | Float[ArrayLike, " N"], pairs, *,
            geometry: str = "3d", kernel="cubic", mask: Optional[Bool[ArrayLike, " N"]] = None,
            n_phi: int = 6) -> Float[Array, " N"]:
     """V_k = 1 / N_k  [m^3; m^2 in "2d"]; 0 where N_k = 0 (masked-out particle, nobody near)."""
@@ -217,7 +217,7 @@ def volume(positions: Float[Array, "N d"], h: Float[ArrayLike, "#N"], pairs, *,
     return jnp.where(ok, 1.0 / jnp.where(ok, n, 1.0), 0.0)
 
 
-def smoothing_density(positions: Float[Array, "N d"], h: Float[ArrayLike, "#N"], pairs, *,
+def smoothing_density(positions: Float[Array, "N d"], h: float | Float[ArrayLike, " N"], pairs, *,
                       geometry: str = "3d", kernel="cubic",
                       mask: Optional[Bool[ArrayLike, " N"]] = None) -> tuple[Float[Array, " N"], int]:
     """The density that sets h, and its dimension d: (N_k, 3) in "3d", (N_k, 2) in "2d", and in
@@ -241,7 +241,7 @@ def _separations(positions, h, idx, alive, geometry, kernel):
                              gather=False, symmetric=False)
 
 
-def adapt_smoothing_length(positions: Float[Array, "N d"], h0: Float[ArrayLike, "#N"], pairs,
+def adapt_smoothing_length(positions: Float[Array, "N d"], h0: float | Float[ArrayLike, " N"], pairs,
                            eta: float = 1.2, n_iter: int = 4, *, geometry: str = "3d",
                            kernel="cubic", mask: Optional[Bool[ArrayLike, " N"]] = None,
                            h_min: Optional[float] = None,
@@ -296,7 +296,7 @@ def _positive(name, v):
 # interpolation, gradient, Laplacian, diffusion
 # =============================================================================================
 def interpolate(values: Float[ArrayLike, "N ..."], positions: Float[Array, "N d"],
-                h: Float[ArrayLike, "#N"], volumes: Float[ArrayLike, " N"], pairs, *,
+                h: float | Float[ArrayLike, " N"], volumes: Float[ArrayLike, " N"], pairs, *,
                 geometry: str = "3d", kernel="cubic", mask: Optional[Bool[ArrayLike, " N"]] = None,
                 normalize: bool = False, n_phi: int = 6) -> Float[Array, "N ..."]:
     """SPH interpolant at the particles: A_k = sum_j V_j A_j W(r_kj, h_kj), self term included.
@@ -320,7 +320,7 @@ def _interpolate(vals, vol, positions, h, idx, alive, *, normalize, geometry, ke
 
 
 def gradient(values: Float[ArrayLike, "N ..."], positions: Float[Array, "N d"],
-             h: Float[ArrayLike, "#N"], volumes: Float[ArrayLike, " N"], pairs, *,
+             h: float | Float[ArrayLike, " N"], volumes: Float[ArrayLike, " N"], pairs, *,
              geometry: str = "3d", kernel="cubic", mask: Optional[Bool[ArrayLike, " N"]] = None,
              correct: bool = True, n_phi: int = 6) -> Float[Array, "N ... d"]:
     """SPH gradient grad A_k = M_k^-1 sum_j V_j (A_j - A_k) grad_k W(r_kj, h_kj).
@@ -348,7 +348,7 @@ def _gradient(vals, vol, positions, h, idx, alive, *, correct, geometry, kernel,
 
 
 def laplacian(values: Float[ArrayLike, "N ..."], positions: Float[Array, "N d"],
-              h: Float[ArrayLike, "#N"], volumes: Float[ArrayLike, " N"], pairs, *,
+              h: float | Float[ArrayLike, " N"], volumes: Float[ArrayLike, " N"], pairs, *,
               geometry: str = "3d", kernel="cubic", mask: Optional[Bool[ArrayLike, " N"]] = None,
               correct: bool = False, n_phi: int = 6) -> Float[Array, "N ..."]:
     """SPH Laplacian of ``values`` (N, ...) -> (N, ...)  [A / m^2].
@@ -359,8 +359,8 @@ def laplacian(values: Float[ArrayLike, "N ..."], positions: Float[Array, "N d"],
         y = x_j - x_k,
     i.e. a second-order consistent Laplacian: exact for every quadratic field on any particle
     arrangement, free boundaries included, wherever the fit is well-posed (elsewhere, e.g.
-    with fewer neighbours than the (d + 1)(d + 2)/2 - 1 unknowns, the Brookshaw value is
-    returned). In axisym the fit is the 3-D one over the points Y of each source ring
+    with fewer neighbours than its unknowns, 5 in "2d", 9 in "3d", 6 in "axisym", the Brookshaw
+    value is returned). In axisym the fit is the 3-D one over the points Y of each source ring
     (ring-averaged, y = Y - x_k), so lap is the 3-D Laplacian d2A/dr2 + (1/r) dA/dr + d2A/dz2
     and exact for a + b z + c z^2 + e r^2 (lap = 2 c + 4 e) up to the axis. Not pairwise
     antisymmetric (not for counts: use :func:`diffusion_rate`).
@@ -379,8 +379,8 @@ def _laplacian(vals, vol, positions, h, idx, alive, *, correct, geometry, kernel
     return eng.laplacian_from(pg, vals, vol, correct=correct)
 
 
-def diffusion_rate(counts: Float[ArrayLike, " N"], D: Float[ArrayLike, "#N"],
-                   positions: Float[Array, "N d"], h: Float[ArrayLike, "#N"],
+def diffusion_rate(counts: Float[ArrayLike, " N"], D: float | Float[ArrayLike, " N"],
+                   positions: Float[Array, "N d"], h: float | Float[ArrayLike, " N"],
                    volumes: Float[ArrayLike, " N"], pairs, *, geometry: str = "3d",
                    kernel="cubic", mask: Optional[Bool[ArrayLike, " N"]] = None,
                    mean: str = "arithmetic", n_phi: int = 6) -> Float[Array, " N"]:

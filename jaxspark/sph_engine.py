@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .kernels import Kernel, get_kernel
 
@@ -96,7 +96,8 @@ def _ring_nodes(K: Kernel, r_a, r_b, dz, h, n_phi):
 
 
 @functools.partial(jax.jit, static_argnames=("kernel", "n_phi", "derivatives"))
-def ring_kernel(r_a, r_b, dz, h, kernel="cubic", n_phi: int = 6, derivatives: bool = False):
+def ring_kernel(r_a: Float[ArrayLike, "..."], r_b: Float[ArrayLike, "..."], dz: Float[ArrayLike, "..."],
+                h: Float[ArrayLike, "..."], kernel="cubic", n_phi: int = 6, derivatives: bool = False):
     """Ring-averaged 3-D kernel between a point on ring a and ring b (axisymmetric SPH).
 
     Wbar = (1/pi) int_0^pi W_3(rho, h) dphi, rho^2 = (r_a - r_b)^2 + dz^2 + 4 r_a r_b sin^2(phi/2)

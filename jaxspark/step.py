@@ -78,7 +78,9 @@ class Env(NamedTuple):
     volume (N,) V_k = 1/N_k (ones when the scene needs no SPH); densities (N, S) entity density
     of every species at the particle [m^-3] (own column = counts_k / V_k); rate_dielectric (N,)
     sigma_k/eps0 (drift) + omega_p^2/max(nu, omega_p) (momentum) [1/s]; nbrs: neighbour list;
-    field_overflow: the tree field's lists overflowed (bool; False for the direct sum).
+    field_overflow: the tree field's lists overflowed (bool; False for the direct sum);
+    pairs: the SPH pair geometry of this configuration (:class:`jaxspark.sph_engine.PairGeometry`;
+    None without SPH), reused by the stages evaluated at the same positions, h, list and alive.
     """
 
     E: jax.Array
@@ -89,6 +91,7 @@ class Env(NamedTuple):
     rate_dielectric: jax.Array
     nbrs: Any
     field_overflow: Any = False
+    pairs: Any = None
 
 
 class Stepper(NamedTuple):
@@ -115,10 +118,36 @@ def _pairs(nbrs):
     return None if nbrs is None else getattr(nbrs, "idx", nbrs)
 
 
-def _sph():
-    from . import sph
+def _engine():
+    from . import sph_engine
 
-    return sph
+    return sph_engine
+
+
+def pair_geometry(scene: Scene, state: State, nbrs, *, velocity_smoothing: bool = False):
+    """The SPH pair geometry of ``state`` on the list ``nbrs`` (None without a list).
+
+    It depends on (positions, h, pair indices, alive) only, so one geometry serves every SPH sum
+    of the step at one configuration: the environment (densities, volumes, species densities,
+    field smoothing), the transport stage that starts there (diffusion, pressure) and the
+    chemistry coupling. The kernel terms asked for are those the scene's step uses (the ring
+    kernel's derivatives only with diffusion or pressure); ``velocity_smoothing``: the Shepard
+    kernel alone (the smoothing of moved velocities).
+    """
+    if nbrs is None:
+        return None
+    if velocity_smoothing:
+        ask = dict(gather=False, symmetric=True, derivatives=0)
+    else:
+        deriv = 2 if scene.has_pressure else (1 if scene.has_diffusion else 0)
+        ask = dict(gather=True, symmetric=True, derivatives=deriv)
+    return _engine().pair_geometry(state.positions, state.h, _pairs(nbrs), state.alive,
+                                   geometry=scene.geometry, kernel=scene.solver.sph_kernel, **ask)
+
+
+def _geometry_at(scene: Scene, state: State, env):
+    """env.pairs (env must be the environment at ``state``), or a new one on env.nbrs."""
+    return env.pairs if env.pairs is not None else pair_geometry(scene, state, env.nbrs)
 
 
 def _neighbor_cutoff(scene: Scene, h) -> float:
@@ -228,35 +257,34 @@ def _species_masks(scene: Scene, state: State):
     return [(state.species == i) & state.alive for i in range(scene.n_species)]
 
 
-def environment(scene: Scene, state: State, params, nbrs) -> Env:
-    """Field, SPH volumes and species densities at the particles (see :class:`Env`)."""
+def environment(scene: Scene, state: State, params, nbrs, pairs=None) -> Env:
+    """Field, SPH volumes and species densities at the particles (see :class:`Env`).
+
+    pairs: the pair geometry of this very configuration (:func:`pair_geometry` of ``state`` on
+    ``nbrs``), to reuse; None: built here.
+    """
     n = state.positions.shape[0]
     dtype = state.positions.dtype
     d = state.positions.shape[1]
-    pairs = _pairs(nbrs)
     S = scene.n_species
     sv = scene.solver
+    if scene.needs_density and pairs is None:
+        pairs = pair_geometry(scene, state, nbrs)
 
     # --- SPH: per-species model-particle density, volumes, species entity densities ------
     if scene.needs_density:
-        sph = _sph()
+        eng = _engine()
         masks = _species_masks(scene, state)
-        own_N = jnp.zeros((n,), dtype)
-        dens_cols = []
-        for i in range(S):
-            Ni = sph.density(state.positions, state.h, pairs, geometry=scene.geometry,
-                             kernel=sv.sph_kernel, mask=masks[i])
-            own_N = jnp.where(state.species == i, Ni, own_N)
+        # N_k from the particle's own species: one pass over same-species pairs
+        own_N = eng.density_from(pairs, eng.same_group(pairs, state.species))
         own_N = jnp.where(state.alive, own_N, 1.0)
         volume = 1.0 / own_N
-        for i in range(S):
-            # sum_j c_j W_kj over species-i neighbours: interpolate (c N) with volumes V
-            val = jnp.where(masks[i], state.counts * own_N, 0.0)
-            ni = sph.interpolate(val, state.positions, state.h, volume, pairs,
-                                 geometry=scene.geometry, kernel=sv.sph_kernel, mask=masks[i])
-            own = state.counts * own_N
-            dens_cols.append(jnp.where(state.species == i, own, ni))
-        densities = jnp.stack(dens_cols, axis=-1)
+        # sum_j c_j W_kj over species-i neighbours, all species in one pass: interpolate the
+        # columns (c N) [species i] with volumes V (a column is 0 off its species)
+        own = state.counts * own_N
+        vals = jnp.stack([jnp.where(masks[i], own, 0.0) for i in range(S)], axis=-1)
+        ni = eng.interpolate_from(pairs, vals, volume)
+        densities = jnp.where(state.species[:, None] == jnp.arange(S)[None, :], own[:, None], ni)
     else:
         own_N = jnp.ones((n,), dtype)
         volume = jnp.ones((n,), dtype)
@@ -274,12 +302,10 @@ def environment(scene: Scene, state: State, params, nbrs) -> Env:
     if ext is not None:
         E = E + ext.field(state.positions, scene.geometry)
     if sv.smoothing and scene.has_field:
-        sph = _sph()
-        n_all = sph.density(state.positions, state.h, pairs, geometry=scene.geometry,
-                            kernel=sv.sph_kernel, mask=state.alive)
+        eng = _engine()
+        n_all = eng.density_from(pairs)
         v_all = jnp.where(state.alive, 1.0 / jnp.where(state.alive, n_all, 1.0), 0.0)
-        E = sph.interpolate(E, state.positions, state.h, v_all, pairs, geometry=scene.geometry,
-                            kernel=sv.sph_kernel, mask=state.alive, normalize=True)
+        E = eng.interpolate_from(pairs, E, v_all, normalize=True)
     E_abs = _norm(E)
 
     # --- local relaxation rate (dielectric limit / semi-implicit drift) ----------------------
@@ -300,7 +326,8 @@ def environment(scene: Scene, state: State, params, nbrs) -> Env:
                 nu = tr.species_collision_frequency(scene, params, idx, E_abs, N_gas)
                 wp2 = ni * qe * qe / (EPS0 * sp.mass)
                 rate = rate + wp2 / jnp.maximum(nu, jnp.sqrt(wp2))
-    return Env(E, E_abs, own_N, volume, densities, rate, nbrs, field_overflow)
+    return Env(E, E_abs, own_N, volume, densities, rate, nbrs, field_overflow,
+               pairs if scene.needs_density else None)
 
 
 def _norm(v):
@@ -433,7 +460,7 @@ def _specific_energy(tab, state):
     return 1.5 * K_BOLTZMANN * state.temperature + ke
 
 
-def _move(scene, state, env, params, tau, tab, semi_implicit_tau):
+def _move(scene, state, env, params, tau, tab, semi_implicit_tau, pairs=None):
     """Displacements, new velocities, heating and work for one stage (no bookkeeping)."""
     n = state.positions.shape[0]
     dtype = state.positions.dtype
@@ -463,7 +490,7 @@ def _move(scene, state, env, params, tau, tab, semi_implicit_tau):
     if any(s.transport.motion == "momentum" for s in scene.species):
         nu = tr.species_collision_frequency(scene, params, state.species, env.E_abs, N_gas)
         a_field = (ELEMENTARY_CHARGE * tab.z * jnp.sign(c) / tab.mass)[:, None] * E
-        a_p = _pressure_acceleration(scene, state, env, tab) if scene.has_pressure else zeros
+        a_p = _pressure_acceleration(scene, state, env, tab, pairs) if scene.has_pressure else zeros
         a = a_field + a_p
         v1, dxm, diss, _ = tr.exact_drag_update(state.velocities, a, nu, tau)
         M = tab.mass * cabs
@@ -479,42 +506,37 @@ def _move(scene, state, env, params, tau, tab, semi_implicit_tau):
     return dx, v_new, jnp.where(alive, heat, 0.0), jnp.where(alive, work, 0.0), jnp.where(alive, pwork, 0.0)
 
 
-def _pressure_acceleration(scene, state, env, tab):
-    """-grad(n k T) / (m n) per species via the SPH gradient  [m/s^2]."""
-    sph = _sph()
-    pairs = _pairs(env.nbrs)
-    out = jnp.zeros_like(state.positions)
-    for i, sp in enumerate(scene.species):
-        if not sp.transport.pressure:
-            continue
-        mask = (state.species == i) & state.alive
-        n_i = jnp.abs(env.densities[:, i])
-        p = n_i * K_BOLTZMANN * state.temperature
-        g = sph.gradient(jnp.where(mask, p, 0.0), state.positions, state.h, env.volume, pairs,
-                         geometry=scene.geometry, kernel=scene.solver.sph_kernel, mask=mask)
-        ok = n_i > 0
-        a = -g / (sp.mass * jnp.where(ok, n_i, 1.0))[:, None]
-        out = jnp.where((mask & ok)[:, None], a, out)
-    return out
+def _pressure_acceleration(scene, state, env, tab, pairs=None):
+    """-grad(n k T) / (m n) per species via the SPH gradient, all species in one pass over
+    same-species pairs  [m/s^2]; pairs: the geometry at ``state`` (default env's)."""
+    eng = _engine()
+    pg = _geometry_at(scene, state, env) if pairs is None else pairs
+    S = scene.n_species
+    press = jnp.asarray([sp.transport.pressure for sp in scene.species])[state.species] & state.alive
+    onehot = state.species[:, None] == jnp.arange(S)[None, :]
+    n_own = jnp.abs(jnp.sum(jnp.where(onehot, env.densities, 0.0), axis=-1))
+    p = n_own * K_BOLTZMANN * state.temperature
+    g = eng.gradient_from(pg, jnp.where(press, p, 0.0)[:, None], env.volume, correct=True,
+                          pair_mask=eng.same_group(pg, state.species))[:, 0]
+    mass = jnp.asarray(scene.masses, state.positions.dtype)[state.species]
+    ok = n_own > 0
+    a = -g / (mass * jnp.where(ok, n_own, 1.0))[:, None]
+    return jnp.where((press & ok)[:, None], a, jnp.zeros_like(state.positions))
 
 
-def _diffuse(scene, state, env, params, tau):
-    """Explicit conservative SPH diffusion of counts over tau, per species: new counts."""
-    sph = _sph()
-    pairs = _pairs(env.nbrs)
+def _diffuse(scene, state, env, params, tau, pairs=None):
+    """Explicit conservative SPH diffusion of counts over tau, every diffusing species in one pass
+    over same-species pairs: new counts. pairs: the geometry at ``state`` (default env's)."""
+    eng = _engine()
+    pg = _geometry_at(scene, state, env) if pairs is None else pairs
     n = state.positions.shape[0]
     N_gas = jnp.full((n,), scene.gas.number_density, state.positions.dtype)
     D = tr.species_diffusion(scene, params, state.species, env.E_abs, N_gas)
-    dc = jnp.zeros_like(state.counts)
-    for i, sp in enumerate(scene.species):
-        if not sp.transport.has_diffusion:
-            continue
-        mask = (state.species == i) & state.alive
-        rate = sph.diffusion_rate(jnp.where(mask, state.counts, 0.0), jnp.where(mask, D, 0.0),
-                                  state.positions, state.h, env.volume, pairs,
-                                  geometry=scene.geometry, kernel=scene.solver.sph_kernel, mask=mask)
-        dc = jnp.where(mask, rate * tau, dc)
-    return state.counts + dc
+    diffusing = jnp.asarray([sp.transport.has_diffusion for sp in scene.species])
+    mask = diffusing[state.species] & state.alive
+    rate = eng.diffusion_from(pg, jnp.where(mask, state.counts, 0.0), jnp.where(mask, D, 0.0),
+                              env.volume, pair_mask=eng.same_group(pg, state.species))
+    return state.counts + jnp.where(mask, rate * tau, 0.0)
 
 
 def _boundaries(scene, old: State, new: State, tab, ledger):
@@ -542,15 +564,19 @@ def _boundaries(scene, old: State, new: State, tab, ledger):
     return new._replace(alive=new.alive & ~leaving), ledger
 
 
-def transport_stage(scene: Scene, state: State, env: Env, params, tau):
+def transport_stage(scene: Scene, state: State, env: Env, params, tau, pairs=None):
     """One transport stage over tau with the environment ``env`` held fixed.
 
+    pairs: the SPH pair geometry at ``state`` on env.nbrs (diffusion, pressure); default
+    env.pairs, which assumes env is the environment at ``state`` (else pass it).
     Returns (new state, ledger dict of this stage's energy/charge terms).
     """
     dtype = state.positions.dtype
     tab = _tables(scene, state, params)
     ledger = _zero_ledger(scene, dtype)
-    dx, v_new, heat, work, pwork = _move(scene, state, env, params, tau, tab, tau)
+    if scene.needs_density and pairs is None:
+        pairs = _geometry_at(scene, state, env)
+    dx, v_new, heat, work, pwork = _move(scene, state, env, params, tau, tab, tau, pairs)
     cabs = jnp.abs(state.counts)
     g = scene.gas.vibrational_fraction
     T, vib, Tg = state.temperature, state.vib_energy, state.gas_temperature
@@ -579,7 +605,7 @@ def transport_stage(scene: Scene, state: State, env: Env, params, tau):
     ledger["loss"] = jnp.sum(to_gas)
     ledger["pressure_work"] = jnp.sum(pwork)
     if scene.has_diffusion:
-        new_counts = _diffuse(scene, state, env, params, tau)
+        new_counts = _diffuse(scene, state, env, params, tau, pairs)
         dabs = jnp.abs(new_counts) - cabs
         ledger["count_energy"] = jnp.sum(jnp.where(state.alive, dabs * _specific_energy(tab, moved), 0.0))
         moved = moved._replace(counts=new_counts)
@@ -591,20 +617,17 @@ def transport_stage(scene: Scene, state: State, env: Env, params, tau):
 
 
 def _smooth_velocities(scene, state, env, tab):
-    """The paper's SPH smoothing of momentum-species velocities (within each species)."""
-    sph = _sph()
-    pairs = _pairs(env.nbrs)
+    """The paper's SPH smoothing of momentum-species velocities (within each species; all
+    species in one Shepard pass over same-species pairs, at the moved positions)."""
+    eng = _engine()
+    pg = pair_geometry(scene, state, env.nbrs, velocity_smoothing=True)
     k0 = _kinetic(scene, state, tab)
     v = state.velocities
-    for i, sp in enumerate(scene.species):
-        if sp.transport.motion != "momentum":
-            continue
-        mask = (state.species == i) & state.alive
-        vs = sph.interpolate(jnp.where(mask[:, None], v, 0.0), state.positions, state.h, env.volume,
-                             pairs, geometry=scene.geometry, kernel=scene.solver.sph_kernel, mask=mask,
-                             normalize=True)
-        v = jnp.where(mask[:, None], vs, v)
-    state = state._replace(velocities=v)
+    mom = jnp.asarray([sp.transport.motion == "momentum" for sp in scene.species])
+    mask = mom[state.species] & state.alive
+    vs = eng.interpolate_from(pg, jnp.where(mask[:, None], v, 0.0), env.volume, normalize=True,
+                              pair_mask=eng.same_group(pg, state.species))
+    state = state._replace(velocities=jnp.where(mask[:, None], vs, v))
     return state, _kinetic(scene, state, tab) - k0
 
 
@@ -657,26 +680,27 @@ def _conservative_changes(scene, mech, state, env, amounts):
     """Count changes (N,) from per-reaction amounts xi (N, R) m^-3, each reaction counted once
     at its host species' particles and scattered onto the other species with normalised kernel
     weights (see jaxspark.scene.Solver.chemistry_coupling)."""
-    sph = _sph()
-    pairs = _pairs(env.nbrs)
+    eng = _engine()
+    pg = _geometry_at(scene, state, env)
     nu = np.asarray(mech.stoichiometry)  # (S, R)
     hosts = _reaction_hosts(mech)
     S, R = nu.shape
     masks = _species_masks(scene, state)
     V = env.volume
     c = state.counts
-    kw = dict(geometry=scene.geometry, kernel=scene.solver.sph_kernel)
     ev = jnp.where(state.alive[:, None], amounts * V[:, None], 0.0)  # events in each volume
     ones = jnp.ones_like(c)
     # normalisations at every particle: sum_l W_kl g_l over species-s particles, g = 1 or |c_l|
+    # (all species in one pass: a column is 0 off its species, so it sums that species only)
+    norm_species = [s for s in range(S) if any(nu[s, j] != 0 and hosts[j] != s for j in range(R))]
     norms = {}
-    for s in range(S):
-        others = [j for j in range(R) if nu[s, j] != 0 and hosts[j] != s]
-        if not others:
-            continue
-        vals = jnp.stack([jnp.ones_like(c), jnp.abs(c)], axis=-1)
-        vals = jnp.where(masks[s][:, None], vals, 0.0)
-        norms[s] = sph.interpolate(vals, state.positions, state.h, ones, pairs, mask=masks[s], **kw)
+    if norm_species:
+        cols = []
+        for s in norm_species:
+            vals = jnp.stack([jnp.ones_like(c), jnp.abs(c)], axis=-1)
+            cols.append(jnp.where(masks[s][:, None], vals, 0.0))
+        got = eng.interpolate_from(pg, jnp.concatenate(cols, axis=-1), ones)
+        norms = {s: got[:, 2 * i: 2 * i + 2] for i, s in enumerate(norm_species)}
     # an event needs a carrier of every other species it changes
     feasible = jnp.ones_like(ev, dtype=bool)
     for j in range(R):
@@ -697,7 +721,8 @@ def _conservative_changes(scene, mech, state, env, amounts):
         if nu[h, j] != 0:
             own = own + jnp.where(state.species == h, nu[h, j] * ev[:, j], 0.0)
     dc = own
-    # scatter to the other species
+    # scatter to the other species: every (receiver s, host hs) pair in one pass
+    cols, targets = [], []
     for s in range(S):
         if s not in norms:
             continue
@@ -709,11 +734,14 @@ def _conservative_changes(scene, mech, state, env, amounts):
             a_p = jnp.where(nk[:, 0] > 0, prod / jnp.where(nk[:, 0] > 0, nk[:, 0], 1.0), 0.0)
             a_c = jnp.where(nk[:, 1] > 0, cons / jnp.where(nk[:, 1] > 0, nk[:, 1], 1.0), 0.0)
             vals = jnp.stack([a_p, a_c], axis=-1)
-            vals = jnp.where(masks[hs][:, None], vals, 0.0)
-            got = sph.interpolate(vals, state.positions, state.h, ones, pairs, mask=masks[hs], **kw)
-            # the interpolation at l sums V_k vals_k W_lk over hosts k: a gather that is the
-            # transpose of the normalised scatter, so sum_l of what arrives equals what left
-            recv = got[:, 0] + jnp.abs(c) * got[:, 1]
+            cols.append(jnp.where(masks[hs][:, None], vals, 0.0))
+            targets.append(s)
+    if cols:
+        # the interpolation at l sums V_k vals_k W_lk over hosts k: a gather that is the
+        # transpose of the normalised scatter, so sum_l of what arrives equals what left
+        got = eng.interpolate_from(pg, jnp.concatenate(cols, axis=-1), ones)
+        for i, s in enumerate(targets):
+            recv = got[:, 2 * i] + jnp.abs(c) * got[:, 2 * i + 1]
             dc = dc + jnp.where(masks[s], recv, 0.0)
     return jnp.where(state.alive, dc, 0.0)
 
@@ -729,6 +757,10 @@ def _stage(scene, state, env, params, tau, nbrs):
         half = state._replace(positions=_reflect_axis(scene, state.positions + dx))
         nbrs = _maybe_update(scene, nbrs, half.positions, half.alive)
         env = environment(scene, half, params, nbrs)
+        # diffusion and pressure at the stage start, on the half-step list: a new geometry
+        pairs = pair_geometry(scene, state, nbrs) if scene.needs_density else None
+        new, ledger = transport_stage(scene, state, env, params, tau, pairs)
+        return new, ledger, nbrs, env.field_overflow
     new, ledger = transport_stage(scene, state, env, params, tau)
     return new, ledger, nbrs, env.field_overflow
 
@@ -746,17 +778,21 @@ def _maybe_update(scene, nbrs, positions, alive):
 
 
 def _adapt_h(scene, state, nbrs):
-    """h_k = eta (1/N_k)^(1/d) from the particle's own species (fixed Newton iterations)."""
+    """h_k = eta (1/N_k)^(1/d) from the particle's own species (fixed Newton iterations; every
+    species in one loop over same-species pairs; clamped at cutoff / support)."""
     if not scene.solver.adapt_h:
         return state
-    sph = _sph()
-    h = state.h
-    for i, mask in enumerate(_species_masks(scene, state)):
-        hi = sph.adapt_smoothing_length(state.positions, state.h, nbrs, scene.solver.h_eta,
-                                        scene.solver.h_iterations, geometry=scene.geometry,
-                                        kernel=scene.solver.sph_kernel, mask=mask)
-        h = jnp.where(mask, hi, h)
-    return state._replace(h=h)
+    from . import sph
+
+    eng = _engine()
+    sv = scene.solver
+    pg = eng.pair_geometry(state.positions, state.h, _pairs(nbrs), state.alive,
+                           geometry=scene.geometry, kernel=sv.sph_kernel, gather=False,
+                           symmetric=False)  # separations only
+    lo, hi = sph.smoothing_length_bounds(nbrs, sv.sph_kernel)
+    h = eng.adapt_from(pg, state.h, float(sv.h_eta), int(sv.h_iterations), lo, hi,
+                       pair_mask=eng.same_group(pg, state.species))
+    return state._replace(h=jnp.where(state.alive, h, state.h))
 
 
 def make_step_fn(scene: Scene):
@@ -781,7 +817,8 @@ def make_step_fn(scene: Scene):
             nbrs = _maybe_update(scene, nbrs, s1.positions, s1.alive)
             env1 = environment(scene, s1, params, nbrs)
             s2, l2 = chemistry_stage(scene, s1, env1, params, dt)
-            env2 = environment(scene, s2, params, nbrs)
+            # chemistry changes counts only: s2 has s1's positions, h, alive and list
+            env2 = environment(scene, s2, params, nbrs, pairs=env1.pairs)
             new, l3, nbrs, fo3 = _stage(scene, s2, env2, params, 0.5 * dt, nbrs)
             ledger = _add(_add(l1, l2), l3)
             field_overflow = (env0.field_overflow | fo1 | env1.field_overflow

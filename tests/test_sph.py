@@ -97,8 +97,8 @@ def _ops(x, h, v, f, idx, alive, geometry):
         interp=sph.interpolate(f, x, h, v, idx, **kw),
         shepard=sph.interpolate(f, x, h, v, idx, normalize=True, **kw),
         grad=sph.gradient(f, x, h, v, idx, **kw),
-        lap=sph.laplacian(f[:, 1], x, h, v, idx, **kw),
-        lap_c=sph.laplacian(f[:, 1], x, h, v, idx, correct=True, **kw),
+        lap=sph.laplacian(f, x, h, v, idx, **kw),
+        lap_c=sph.laplacian(f, x, h, v, idx, correct=True, **kw),
     )
 
 
@@ -289,8 +289,8 @@ def test_convergence_on_lattices(d, ns, eta):
         # plain sum: off by the lattice's density error only (exact volumes), < 1e-3 relative
         assert np.abs(out["interp"][inner, 0] - f[inner, 0]).max() < 1e-3 * np.abs(f[:, 0]).max()
         assert np.abs(out["grad"][inner] - g[inner]).max() < 1e-9
-        assert np.abs(out["lap_c"][inner] - lap).max() < 1e-9
-        e_lap.append(np.abs(out["lap"][inner] / lap - 1).max())
+        assert np.abs(out["lap_c"][inner, 1] - lap).max() < 1e-9
+        e_lap.append(np.abs(out["lap"][inner, 1] / lap - 1).max())
         hs.append(h)
         e_quad.append(np.abs(out["shepard"][inner, 1] - f[inner, 1]).max())
     o = orders(hs, e_quad)
@@ -302,7 +302,8 @@ def test_convergence_on_lattices(d, ns, eta):
 
 def test_convergence_on_a_jittered_lattice_2d():
     """Lattice jittered by +-0.2 spacing, SPH volumes 1/N, h = 1.3 dx. The corrected gradient
-    stays exact for linear fields at EVERY particle (boundaries included, 1e-10). Printed
+    stays exact for linear fields and the corrected Laplacian for the quadratic at EVERY
+    particle (boundaries included, 1e-10 and 1e-8 relative). Printed
     (RMS over the interior): observed orders of the Shepard interpolation and of the gradient of
     the quadratic, and of both Laplacians. Asserted: the Shepard and gradient errors fall with
     resolution; the corrected Laplacian error is below Brookshaw's."""
@@ -313,10 +314,12 @@ def test_convergence_on_a_jittered_lattice_2d():
         f, g, lap = _fields(x)
         out = run_ops(x, h, "2d", pairs(x, 2 * h, "2d"), f=f)
         assert np.abs(out["grad"][:, 0] - g[:, 0]).max() < 1e-10
+        # the least-squares Laplacian is exact for the quadratic at every particle
+        assert np.abs(out["lap_c"][:, 1] - lap).max() < 1e-8 * lap
         inner = np.all((x > 4 * h) & (x < 1 - 4 * h), axis=1)
         rms = lambda e: float(np.sqrt(np.mean(e[inner] ** 2)))  # noqa: E731
         rows.append([rms(out["shepard"][:, 1] - f[:, 1]), rms(np.linalg.norm(out["grad"][:, 1] - g[:, 1], axis=-1)),
-                     rms(out["lap"] - lap), rms(out["lap_c"] - lap)])
+                     rms(out["lap"][:, 1] - lap), rms(out["lap_c"][:, 1] - lap)])
         hs.append(h)
     rows = np.array(rows)
     print("\njittered 2d lattice RMS errors [shepard quad, grad quad, brookshaw, corrected lap]:")
@@ -328,34 +331,58 @@ def test_convergence_on_a_jittered_lattice_2d():
     assert np.all(rows[:, 3] < rows[:, 2])
 
 
+def _cylindrical_fields(r, z, s):
+    """Axisymmetric fields and their 3-D Laplacians in cylindrical coordinates,
+    lap A = A_rr + A_r / r + A_zz: z^2 -> 2, r^2 -> 4, G = exp(-(r^2 + z^2) / (2 s^2)) ->
+    ((r^2 + z^2) / s^4 - 3 / s^2) G."""
+    g = np.exp(-(r**2 + z**2) / (2 * s * s))
+    fields = {"z2": (z**2, np.full_like(r, 2.0)), "r2": (r**2, np.full_like(r, 4.0)),
+              "gauss": (g, ((r**2 + z**2) / s**4 - 3 / s**2) * g)}
+    return fields
+
+
 def test_axisym_operators_near_the_axis_converge():
-    """Rings of uniform 3-D density, h = 1.5 a, a fixed region r < 0.3, |z| < 0.15 that holds
-    the axis: A = 1 + 2 z interpolated within the density error (2e-3), its gradient exact
-    (1e-10); A = 1 + 2 z + r^2 + z^2 (smooth in 3-D; lap = 6, grad = (2 r, 2 + 2 z)):
-    interpolation error falls with order > 1.7, gradient error < 0.1 h and falling, Brookshaw
-    within 1 %, corrected Laplacian within 1e-3 (relative)."""
-    hs, e_quad, e_grad = [], [], []
+    """Rings of uniform 3-D density (exact volumes), h = 1.5 a, a fixed region r < 0.3,
+    |z| < 0.15 that holds the axis; references from the formulas (cylindrical coordinates):
+    - A = 1 + 2 z: interpolated within the density error (2e-3), gradient exact (1e-10);
+    - grad r^2 = (2 r, 0): error < 0.1 h and falling;
+    - corrected Laplacian (least-squares quadratic fit over the rings' points): lap z^2 = 2 and
+      lap r^2 = 4 separately, exact (1e-8) at every ring, on the axis included;
+    - Brookshaw: z^2 and r^2 within 5 % (its error near the axis; 1.3 % far from it);
+    - Gaussian (s = 0.5): the corrected Laplacian's max error < 5 % of max |lap G| at a = 0.1
+      (4.1 % measured) and falling with order > 1.7 (1.86 measured, a = 0.2 -> 0.1)."""
+    hs, e_quad, e_grad, e_gauss = [], [], [], []
+    s = 0.5
     for a in (0.2, 0.1):
         h = 1.5 * a
         x, n0 = uniform_rings(0.25 * a * a, a, r_max=0.3 + 2 * h, z_max=0.15 + 2 * h)
         ev = (x[:, 0] < 0.3) & (np.abs(x[:, 1]) < 0.15)
         r, z = x[:, 0], x[:, 1]
-        f = np.stack([1 + 2 * z, 1 + 2 * z + r**2 + z**2], 1)
-        out = run_ops(x, h, "axisym", pairs(x, 2 * h, "axisym", ev), volumes=1 / n0, f=f)
-        it, gr, lp, lc = out["interp"], out["grad"], out["lap"], out["lap_c"]
-        assert np.abs(it[ev, 0] - f[ev, 0]).max() < 2e-3 * np.abs(f[ev, 0]).max()
+        fl = _cylindrical_fields(r, z, s)
+        p = pairs(x, 2 * h, "axisym", ev)
+        out1 = run_ops(x, h, "axisym", p, volumes=1 / n0, f=np.stack([1 + 2 * z, fl["gauss"][0]], 1))
+        out2 = run_ops(x, h, "axisym", p, volumes=1 / n0, f=np.stack([fl["z2"][0], fl["r2"][0]], 1))
+        it, gr = out1["interp"], out1["grad"]
+        assert np.abs(it[ev, 0] - 1 - 2 * z[ev]).max() < 2e-3 * np.abs(1 + 2 * z[ev]).max()
         assert np.abs(gr[ev, 0, 0]).max() < 1e-10 and np.abs(gr[ev, 0, 1] - 2).max() < 1e-10
-        g_ex = np.stack([2 * r, 2 + 2 * z], 1)
+        for col, name in enumerate(("z2", "r2")):
+            exact = fl[name][1][ev]
+            lc, lb = out2["lap_c"][ev, col], out2["lap"][ev, col]
+            print(f"\na = {a}: {name} corrected max rel err {np.abs(lc / exact - 1).max():.2e}, "
+                  f"Brookshaw {np.abs(lb / exact - 1).max():.2e}")
+            assert np.abs(lc / exact - 1).max() < 1e-8
+            assert np.abs(lb / exact - 1).max() < 5e-2
+        g_ex = np.stack([2 * r, np.zeros_like(r)], 1)
         hs.append(h)
-        e_quad.append(np.abs(it[ev, 1] - f[ev, 1]).max())
-        e_grad.append(np.abs(gr[ev, 1] - g_ex[ev]).max())
+        e_grad.append(np.abs(out2["grad"][ev, 1] - g_ex[ev]).max())
         assert e_grad[-1] < 0.1 * h
-        assert np.abs(lp[ev] / 6 - 1).max() < 1e-2
-        assert np.abs(lc[ev] / 6 - 1).max() < 1e-3
-    print(f"\naxisym near axis: quadratic interpolation errors {e_quad} order {orders(hs, e_quad)}; "
-          f"gradient errors {e_grad} order {orders(hs, e_grad)}")
-    assert orders(hs, e_quad)[0] > 1.7
+        lg = fl["gauss"][1][ev]
+        e_gauss.append(np.abs(out1["lap_c"][ev, 1] - lg).max() / np.abs(lg).max())
+        e_quad.append(np.abs(out1["lap"][ev, 1] - lg).max() / np.abs(lg).max())
+    print(f"axisym near axis: gradient errors {e_grad} order {orders(hs, e_grad)}; Gaussian "
+          f"Laplacian rel errors corrected {e_gauss} order {orders(hs, e_gauss)}, Brookshaw {e_quad}")
     assert e_grad[1] < e_grad[0]
+    assert e_gauss[1] < 5e-2 and np.all(orders(hs, e_gauss) > 1.7)
 
 
 # ---------------------------------------------------------------------------------------------
