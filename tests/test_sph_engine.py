@@ -256,7 +256,9 @@ def test_operators_match_numpy_formulas_3d():
     M = np.zeros((n, 3, 3))
     np.add.at(s, k, np.where(use, V[j], 0)[:, None] * (A[j] - A[k])[:, None] * gw)
     np.add.at(M, k, np.where(use, V[j], 0)[:, None, None] * gw[:, :, None] * (-dx)[:, None, :])
-    grad = np.einsum("nab,nb->na", np.linalg.inv(M), s)
+    ok = np.linalg.det(M) > 1e-3  # the operator's rule: M = I where det M < 1e-3
+    Minv = np.where(ok[:, None, None], np.linalg.inv(np.where(ok[:, None, None], M, np.eye(3))), np.eye(3))
+    grad = np.einsum("nab,nb->na", Minv, s)
     kw = dict(geometry="3d", mask=jnp.asarray(alive))
     close(sph.density(x, h, idx, **kw)[alive], dens[alive])
     close(sph.interpolate(A, x, h, V, idx, **kw), interp)
