@@ -39,6 +39,7 @@ Sources
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -69,36 +70,82 @@ def _floor(td, floor=TD_FLOOR):
     return jnp.where(td > floor, td, floor)
 
 
+# --- joins of the fits' branches -----------------------------------------------------------
+# The published fits switch branch with a kink (or a small step) in E/N. The smooth model
+# (default) replaces each switch by a C2 blend (1 - s) left + s right, s the smootherstep
+# 6 t^5 - 15 t^4 + 10 t^3 of t = (ln td - ln lo) / (ln hi - ln lo) on a window [lo, hi] in Td;
+# outside the windows it is the published fit exactly. Windows (Td) and the largest relative
+# deviation from the published fit inside them are in docs/coefficients.md and BLEND_WINDOWS.
+BLEND_HALF_WIDTH = 0.03  # half-width of the symmetric windows, in ln(E/N)
+_CLAMP_WIDTH = 2e-3  # width in ln(E/N) of the one-sided window above the eta2 zero crossing
+_TD_ETA2_ZERO = 2.893e-23 / 6.089e-25  # Td, zero of the low eta2 branch (47.511 Td)
+
+
+def _window(td0, half=BLEND_HALF_WIDTH):
+    return (td0 * math.exp(-half), td0 * math.exp(half))
+
+
+# name -> (lo, hi) in Td; the published fit switches at the geometric centre of each window,
+# except eta2_clamp, whose window starts at the zero of the low branch (eta2 = 0 below it)
+BLEND_WINDOWS = {
+    "drift_2.6Td": _window(2.6),
+    "drift_10Td": _window(10.0),
+    "drift_200Td": _window(200.0),
+    "alpha_150Td": _window(150.0),
+    "eta2_clamp": (_TD_ETA2_ZERO, _TD_ETA2_ZERO * math.exp(_CLAMP_WIDTH)),
+    "eta2_105Td": _window(105.0),
+    "mobility_negative_50Td": _window(50.0),
+}
+# published switch points (Td): the branch on the left holds up to and including td0
+_SWITCH = {"drift_2.6Td": 2.6, "drift_10Td": 10.0, "drift_200Td": 200.0, "alpha_150Td": 150.0,
+           "eta2_clamp": _TD_ETA2_ZERO, "eta2_105Td": 105.0, "mobility_negative_50Td": 50.0}
+
+
+def _join(td, name, left, right, published):
+    """Branch ``left`` below the switch and ``right`` above: the published switch
+    (``published=True``) or the C2 smootherstep blend over BLEND_WINDOWS[name] (ln E/N)."""
+    if published:
+        return jnp.where(td <= _SWITCH[name], left, right)
+    lo, hi = BLEND_WINDOWS[name]
+    t = (jnp.log(_floor(td)) - math.log(lo)) / math.log(hi / lo)
+    t = jnp.clip(t, 0.0, 1.0)
+    s = t * t * t * (t * (6.0 * t - 15.0) + 10.0)
+    return (1.0 - s) * left + s * right
+
+
 # --- Morrow–Lowke fits, in td = E/N [Td] --------------------------------------------------
-def _ml_drift_cm_s(td):
+def _ml_drift_cm_s(td, published=False):
     """|W_e| in cm/s (x = 1e-17 td)."""
-    return jnp.where(
-        td <= 2.6,
-        6.87e5 * td + 3.38e4,
-        jnp.where(
-            td <= 10.0,
-            7.2973e4 * td + 1.63e6,
-            jnp.where(td <= 200.0, 1.03e5 * td + 1.3e6, 7.4e4 * td + 7.1e6),
-        ),
-    )
+    w = _join(td, "drift_200Td", 1.03e5 * td + 1.3e6, 7.4e4 * td + 7.1e6, published)
+    w = _join(td, "drift_10Td", 7.2973e4 * td + 1.63e6, w, published)
+    return _join(td, "drift_2.6Td", 6.87e5 * td + 3.38e4, w, published)
 
 
-def _ml_alpha_m(td, n_rel):
+def _ml_alpha_m(td, n_rel, published=False):
     """alpha in 1/m at N = n_rel N0: (alpha/N in m^2, the cm^2 fit x 1e-4) x N. The prefactor
     is multiplied before the exponential so float32 keeps alpha down to ~1e-38 1/m."""
     t = _floor(td)
-    return jnp.where(
-        td <= 150.0,
+    return _join(
+        td, "alpha_150Td",
         (6.619e-21 * N0_MORROW_LOWKE) * n_rel * jnp.exp(-559.3 / t),
         (2.0e-20 * N0_MORROW_LOWKE) * n_rel * jnp.exp(-724.8 / t),
+        published,
     )
 
 
-def _ml_eta2_over_n_m2(td):
-    """Two-body attachment eta2/N in m^2; clamped at 0 below td = 47.51."""
+def _ml_eta2_over_n_m2(td, published=False):
+    """Two-body attachment eta2/N in m^2; zero below td = 47.511 (the low branch's zero)."""
     low = 6.089e-25 * td - 2.893e-23
-    low = jnp.where(low > 0.0, low, 0.0)
-    return jnp.where(td <= 105.0, low, 8.889e-26 * td + 2.567e-23)
+    low = _join(td, "eta2_clamp", jnp.zeros_like(low), low, published)
+    if published:
+        low = jnp.where(low > 0.0, low, 0.0)
+    return _join(td, "eta2_105Td", low, 8.889e-26 * td + 2.567e-23, published)
+
+
+def _ml_mobility_negative(td, n_rel, published=False):
+    """Negative-ion mobility in m^2/(V s): 1.86e-4 (N0/N) up to 50 Td, 2.7e-4 (N0/N) above."""
+    one = jnp.ones_like(td)
+    return _join(td, "mobility_negative_50Td", 1.86e-4 * one, 2.7e-4 * one, published) / n_rel
 
 
 # eta3/N^2 = 4.7778e-59 cm^5 x^-1.2749 with x = 1e-17 td; in m^5: x 1e-10.
@@ -149,27 +196,30 @@ class MorrowLowkeCoefficients(NamedTuple):
         return (self.alpha - self.eta) * self.drift_velocity
 
 
-def morrow_lowke(E, N=N0_MORROW_LOWKE) -> MorrowLowkeCoefficients:
+def morrow_lowke(E, N=N0_MORROW_LOWKE, *, published: bool = False) -> MorrowLowkeCoefficients:
     """Morrow–Lowke (1997) dry-air coefficients at |E| (V/m) and gas density N (m^-3).
 
-    Returns a MorrowLowkeCoefficients (SI). E may be 0: every output stays finite (the E/N
-    used by the diverging eta3 and by D_e = ... |W_e|/E is floored at TD_FLOOR Td, with a
-    zero gradient below the floor).
+    Returns a MorrowLowkeCoefficients (SI). Default: the smooth (C2 in E/N) model, equal to
+    the published fit outside the BLEND_WINDOWS and within the bounds of docs/coefficients.md
+    inside them; ``published=True`` (or :func:`morrow_lowke_raw`): the fit as published, with
+    its kinks and steps. E may be 0: every output stays finite (the E/N used by the diverging
+    eta3 and by D_e = ... |W_e|/E is floored at TD_FLOOR Td, with a zero gradient below the
+    floor).
     """
     E = jnp.abs(jnp.asarray(E, dtype=jnp.result_type(E, float)))
     N = jnp.asarray(N, dtype=E.dtype)
     td = reduced_field(E, N)
     n_rel = N / N0_MORROW_LOWKE
-    w = 1e-2 * _ml_drift_cm_s(td)  # m/s
-    alpha = _ml_alpha_m(td, n_rel)
-    eta2 = _ml_eta2_over_n_m2(td) * N
+    w = 1e-2 * _ml_drift_cm_s(td, published)  # m/s
+    alpha = _ml_alpha_m(td, n_rel, published)
+    eta2 = _ml_eta2_over_n_m2(td, published) * N
     eta3 = _ml_eta3_m(td, n_rel)
     tdf = _floor(td)
     # W/E with E floored (E_f = tdf * 1e-21 * N); D_e = 0.3341e9 x^0.54069 W/E, x = 1e-17 td
     mob_e = w / (tdf * (TOWNSEND * N))
     diff = 0.3341e9 * (1e-17 * tdf) ** 0.54069 * mob_e
     mob_p = 2.34e-4 / n_rel
-    mob_n = jnp.where(td > 50.0, 2.7e-4, 1.86e-4) / n_rel
+    mob_n = _ml_mobility_negative(td, n_rel, published)
     beta = jnp.full_like(td, BETA_ELECTRON_ION)
     return MorrowLowkeCoefficients(
         drift_velocity=w,
@@ -185,6 +235,12 @@ def morrow_lowke(E, N=N0_MORROW_LOWKE) -> MorrowLowkeCoefficients:
         recombination_ion_ion=jnp.full_like(td, BETA_ION_ION),
         reduced_field=td,
     )
+
+
+def morrow_lowke_raw(E, N=N0_MORROW_LOWKE) -> MorrowLowkeCoefficients:
+    """The Morrow–Lowke (1997) fits exactly as published (branch switches with kinks and steps
+    in E/N); ``morrow_lowke(E, N, published=True)``. For comparison with literature values."""
+    return morrow_lowke(E, N, published=True)
 
 
 # --- internal helpers used by the rate laws (scaled: td in Td, n_rel = N / N0_MORROW_LOWKE)
