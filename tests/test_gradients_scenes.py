@@ -1,0 +1,144 @@
+"""Derivatives of every registered scene with respect to every float leaf of its params.
+
+For each name in ``jaxspark.scenes.names()`` (a scene registered later is covered without
+anyone remembering): the scene at a small size, a few fixed steps through
+``jaxspark.calibrate.schedule_rollout``, a scalar loss mixing every observable and the final
+positions (each term scaled by its value at the defaults, random fixed weights, so no term
+dominates or cancels), and a perturbation theta added to every scalar entry of
+``scene.default_params()``. Reverse mode (jax.grad) and forward mode (jax.jacfwd) agree, and
+both equal central differences at two step sizes that agree with each other (the differences
+have converged); the reference is their Richardson extrapolation. Relative error <= 1e-6.
+
+Non-differentiable inputs: none of the params leaves (every leaf is a float). The discrete
+choices live in the Scene (builder keywords: n, n_per_axis, seed, model, field_method,
+chemistry_method, motion, ...) and are not params; see README ("Gradients"). One method limit:
+chemistry_method="exponential" (the avalanche default) is forward-mode only (a data-dependent
+while_loop; jaxspark.calibrate picks forward mode for it): its scene is checked with that
+method in forward mode and with "rosenbrock" in both modes.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxspark import calibrate as cal
+from jaxspark import scenes
+from jaxspark.step import make_step
+
+# small sizes, a fixed step and a step count per scene; a scene not listed runs at its defaults
+SMALL = {
+    "avalanche": dict(n_per_axis=3, t_end=4e-11, chemistry_method="rosenbrock"),
+    "dielectric-relaxation": dict(radius_cells=2.0),
+    "gaussian-drift": dict(n_per_axis=5),
+    "leader-tip": dict(n=12),
+}
+DT = {"avalanche": 1e-11, "dielectric-relaxation": 1e-13, "gaussian-drift": 1e-11,
+      "leader-tip": 1e-10}
+N_STEPS = 3
+RTOL = 1e-6
+H = (1e-3, 5e-4)  # central-difference steps in theta (log units for log_* leaves)
+SKIP_OBS = ("time", "dt")  # fixed by the schedule
+
+
+def _setup(scene, dt, n_steps, state=None):
+    state = scene.initial_state() if state is None else state
+    sch = cal.make_schedule(scene, n_steps * dt, dt=dt)
+    ss = cal.schedule_scene(scene, sch)
+    nbrs = make_step(ss).neighbors(state, 1.0)
+    return ss, state, sch, nbrs
+
+
+def _loss_and_names(scene, dt, n_steps=N_STEPS, state=None, window=None):
+    """(loss(theta), parameter names, parts) for the scene; theta (P,) adds to every entry."""
+    ss, state, sch, nbrs = _setup(scene, dt, n_steps, state)
+    base = scene.default_params()
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(base)
+    names, sizes = [], []
+    for path, leaf in leaves:
+        assert jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating), path  # no discrete leaf
+        key = ".".join(str(getattr(k, "key", k)) for k in path)
+        n = int(np.size(leaf))
+        sizes.append(n)
+        names += [key] if np.ndim(leaf) == 0 else [f"{key}[{i}]" for i in range(n)]
+    # the same entries jaxspark.calibrate addresses
+    assert len(names) == len(cal.param_names(scene, base)), (names, cal.param_names(scene, base))
+    offsets = np.cumsum([0] + sizes)
+
+    def params_at(theta):
+        new = [jnp.asarray(leaf) + theta[offsets[j]:offsets[j + 1]].reshape(np.shape(leaf))
+               for j, (_, leaf) in enumerate(leaves)]
+        return jax.tree_util.tree_unflatten(treedef, new)
+
+    def parts(theta):
+        fs, _, obs = cal.schedule_rollout(ss, state, params_at(theta), sch.t_stop, nbrs,
+                                          checkpoint="none", gradient_window=window)
+        out = {k: v for k, v in obs.items() if k not in SKIP_OBS
+               and jnp.issubdtype(jnp.asarray(v).dtype, jnp.floating)}
+        out["positions"] = fs.positions - state.positions
+        return out
+
+    ref = {k: np.asarray(v) for k, v in jax.jit(parts)(jnp.zeros(len(names))).items()}
+    rms = {k: float(np.sqrt(np.mean(v**2))) for k, v in ref.items()}
+    # quantities that vanish by symmetry or conservation (net charge, mean velocity of a
+    # symmetric cloud) are round-off: scale them by the quantity they cancel out of, or their
+    # round-off noise, divided by its own size, would swamp the differences
+    rms["net_charge"] = max(rms.get("net_charge", 0.0), 1e-3 * rms.get("charge", 0.0))
+    rms["outflow_charge"] = max(rms.get("outflow_charge", 0.0), 1e-3 * rms.get("charge", 0.0))
+    rms["mean_velocity"] = max(rms.get("mean_velocity", 0.0),
+                               1e-3 * rms["positions"] / (n_steps * dt))
+    rng = np.random.default_rng(0)
+    weights = {}
+    for k, v in ref.items():
+        if not (np.isfinite(rms[k]) and rms[k] > 0):
+            continue
+        weights[k] = jnp.asarray(rng.uniform(0.5, 1.5, v.shape) / (rms[k] * v.size))
+
+    def loss(theta):
+        p = parts(theta)
+        return sum(jnp.sum(p[k] * w) for k, w in weights.items())
+
+    return loss, names, weights
+
+
+def _check(loss, names, theta0=None, modes=("reverse", "forward"), label=""):
+    theta0 = jnp.zeros(len(names)) if theta0 is None else theta0
+    f = jax.jit(loss)
+    eye = np.eye(len(names))
+    fd = [np.array([(float(f(theta0 + h * e)) - float(f(theta0 - h * e))) / (2 * h) for e in eye])
+          for h in H]
+    ref = (4 * fd[1] - fd[0]) / 3  # Richardson: O(h^4)
+    scale = np.maximum(np.abs(ref), 1e-3 * np.abs(ref).max())
+    # converged: the two step sizes agree to the O(h^2) truncation, well below the check
+    assert np.all(np.abs(fd[0] - fd[1]) <= 1e-4 * scale), (label, fd)
+    assert np.abs(ref).max() > 0, label
+    out = {}
+    if "reverse" in modes:
+        out["reverse"] = np.asarray(jax.jit(jax.grad(loss))(theta0))
+    if "forward" in modes:
+        out["forward"] = np.asarray(jax.jit(jax.jacfwd(loss))(theta0))
+    for mode, g in out.items():
+        err = np.abs(g - ref) / scale
+        bad = [(names[i], g[i], ref[i]) for i in np.nonzero(err > RTOL)[0]]
+        assert not bad, f"{label} {mode}: {bad}"
+    return out, ref
+
+
+@pytest.mark.parametrize("name", scenes.names())
+def test_every_param_of_every_scene(name):
+    """Reverse and forward mode against converged central differences, every params entry."""
+    sc = scenes.get(name, **SMALL.get(name, {}))
+    dt = DT.get(name, sc.solver.dt_fixed or 1e-12)
+    loss, names, weights = _loss_and_names(sc, dt)
+    assert "positions" in weights or name == "avalanche"  # the avalanche's particles move
+    out, _ = _check(loss, names, label=name)
+    np.testing.assert_allclose(out["forward"], out["reverse"], rtol=1e-10,
+                               atol=1e-12 * np.abs(out["reverse"]).max())
+
+
+def test_avalanche_default_chemistry_forward_mode():
+    """The avalanche's default chemistry_method ("exponential") in forward mode."""
+    sc = scenes.get("avalanche", n_per_axis=3, t_end=4e-11)
+    assert sc.solver.chemistry_method == "exponential"
+    loss, names, _ = _loss_and_names(sc, DT["avalanche"])
+    _check(loss, names, modes=("forward",), label="avalanche/exponential")
