@@ -14,6 +14,8 @@ from jaxspark import units
 from jaxspark.field import axisym, electric_field, electric_potential, field_at, potential_at
 from jaxspark.kernels import softened_charge
 
+from _kernel_reference import softened as _softened
+
 K_E = 1.0 / (4.0 * math.pi * units.EPS0)
 
 
@@ -180,9 +182,29 @@ def test_self_ring_included_only_when_softened():
         E = np.asarray(electric_field(x, q, geometry="axisym", **kw))
         assert E[0, 0] > 0 and abs(E[0, 1]) < 1e-9 * E[0, 0]
         np.testing.assert_allclose(E, np.asarray(field_at(x, x, q, geometry="axisym", **kw)), rtol=1e-14)
-        # a >> h: the hoop field of a ring ~ lam/(4 pi eps0 a) (ln(8a/L) + O(1)), L ~ the softening
-        lam = float(q[0]) / (2 * math.pi * 0.2)
-        assert 0.5 < E[0, 0] / (lam / (4 * math.pi * units.EPS0 * 0.2) * math.log(8 * 0.2 / 0.01)) < 1.5
+        # reference: the model of axisym's docstring written in numpy/scipy: the exact ring
+        # potential (2/pi) K(m)/S with the geometry lifted, D2 = d^2 + eps2, S2 = s^2 + eps2,
+        # eps2 = e(d^2) + e(s^2), e(x^2) = h^2 exp(-2 P2(x/h)) - x^2, P2 the 2-D kernel-smeared
+        # line potential (from the kernel formula, tests/_kernel_reference.py); E_r = -dphi/dr
+        # at the ring's own position by central differences of that potential
+        a, z0, h = 0.2, 0.1, kw["h"]
+
+        def e_lift(x2):
+            p2 = _softened(kw["kernel"], 2, np.sqrt(x2) / h)[1]
+            return h * h * np.exp(-2.0 * p2) - x2
+
+        def phi(r):
+            d2, s2 = (r - a) ** 2, (r + a) ** 2
+            eps2 = e_lift(d2) + e_lift(s2)
+            D2, S2 = d2 + eps2, s2 + eps2
+            return K_E * float(q[0]) * (2 / math.pi) * special.ellipk(1 - D2 / S2) / np.sqrt(S2)
+
+        dr = 1e-6 * a
+        er_ref = -(phi(a + dr) - phi(a - dr)) / (2 * dr)
+        np.testing.assert_allclose(E[0, 0], er_ref, rtol=1e-6)
+        # and the hoop field of a thin ring, lam/(4 pi eps0 a) (ln(8a/L) + O(1)): within 30 %
+        lam = float(q[0]) / (2 * math.pi * a)
+        assert 0.7 < E[0, 0] / (lam / (4 * math.pi * units.EPS0 * a) * math.log(8 * a / h)) < 1.3
 
 
 def test_disc_on_axis_from_rings():

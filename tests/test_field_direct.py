@@ -13,6 +13,8 @@ from jaxspark.field import direct, electric_field, electric_potential, field_at,
 from jaxspark.field.pair import resolve_pair_model
 from jaxspark.kernels import softened_charge
 
+from _kernel_reference import softened as _softened
+
 K3 = 1.0 / (4 * math.pi * units.EPS0)
 K2 = 1.0 / (2 * math.pi * units.EPS0)
 
@@ -33,7 +35,8 @@ SOFT = {
 
 
 def _reference(x, q, geometry, kw):
-    """Independent numpy all-pairs reference (self excluded) from the formulas in pair.py's table."""
+    """Independent numpy all-pairs reference (self excluded) from the formulas in pair.py's table
+    (kernel-softened charges from _softened, not from jaxspark.kernels)."""
     d = x.shape[1]
     dx = x[:, None, :] - x[None, :, :]
     r2 = np.sum(dx * dx, -1)
@@ -53,9 +56,8 @@ def _reference(x, q, geometry, kw):
             elif kern == "plummer":
                 g, p = (r2 + h**2) ** -1.5, (r2 + h**2) ** -0.5
             else:
-                sc = softened_charge(kern, 3)
-                g = np.asarray(sc.field_factor(r2 / h**2)) / h**3
-                p = np.asarray(sc.potential(r2 / h**2)) / h
+                gq, pq = _softened(kern, 3, r / h)
+                g, p = gq / h**3, pq / h
             c = K3
         else:
             if kern is None and "softening" not in kw:
@@ -64,9 +66,8 @@ def _reference(x, q, geometry, kw):
                 L = kw.get("softening", h)
                 g, p = 1 / (r2 + L**2), -0.5 * np.log(r2 + L**2)
             else:
-                sc = softened_charge(kern, 2)
-                g = np.asarray(sc.field_factor(r2 / h**2)) / h**2
-                p = np.asarray(sc.potential(r2 / h**2)) - np.log(h)
+                gq, pq = _softened(kern, 2, r / h)
+                g, p = gq / h**2, pq - np.log(h)
             c = K2
     g = np.where(off, g, 0.0)
     p = np.where(off, p, 0.0)

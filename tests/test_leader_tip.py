@@ -167,10 +167,24 @@ def test_particles_carry_the_net_charge(zone):
     q = np.asarray(s.charges)
     assert np.sum(q[q > 0]) == pytest.approx(zone.q_pos, rel=1e-10)
     assert np.sum(q[q < 0]) == pytest.approx(zone.q_neg, rel=1e-10)
-    # without the rescaling the paper's q_k = rho_q / N_model is an unbiased estimate (10 %)
-    raw = lt.sample_particles(jax.random.PRNGKey(1), zone, N_STAT, exact_charge=False)
-    qr = np.asarray(raw.charges)
-    assert np.sum(qr[qr > 0]) == pytest.approx(zone.q_pos, rel=0.1)
+    # the physics, without the rescaling: the paper's q_k = rho_q / N_model is an unbiased
+    # estimate of the zone's charge. Over 12 seeds the mean positive and negative totals equal
+    # the integrals of the net density (trapezoid over the zone's grid, written here) within
+    # 3 standard errors, and the standard error is small (< 2 %), so the check is sharp.
+    rho_g, rho_q = np.asarray(zone.rho), np.asarray(zone.rho_q)
+    shell = 4.0 * np.pi * rho_g**2
+    q_pos_ref = np.trapezoid(np.where(rho_q > 0, rho_q, 0.0) * shell, rho_g)
+    q_net_ref = np.trapezoid(rho_q * shell, rho_g)
+    tot = []
+    for seed in range(12):
+        raw = lt.sample_particles(jax.random.PRNGKey(100 + seed), zone, N_STAT, exact_charge=False)
+        qr = np.asarray(raw.charges)
+        tot.append((qr[qr > 0].sum(), qr.sum()))
+    tot = np.array(tot)
+    mean, se = tot.mean(0), tot.std(0, ddof=1) / np.sqrt(len(tot))
+    assert se[0] < 0.02 * q_pos_ref
+    assert abs(mean[0] - q_pos_ref) < 3 * se[0], (mean[0], q_pos_ref, se[0])
+    assert abs(mean[1] - q_net_ref) < 3 * se[1] + 1e-3 * q_pos_ref, (mean[1], q_net_ref, se[1])
     # sign follows the local net density; h = 1.2 N_model^(-1/3)
     rho = np.hypot(*np.asarray(s.positions).T)
     np.testing.assert_array_equal(np.sign(q), np.sign(np.interp(rho, zone.rho, zone.rho_q)))
@@ -274,6 +288,20 @@ def test_multi_scene_and_registry():
     st = sc.initial_state()
     assert st.positions.shape == (60, 2) and np.all(np.asarray(st.counts) > 0)
     hash(sc)
+    # a few steps (the multi-species run blows up near 10 ns, issue 19: not stepped that far):
+    # finite, and every reaction conserves charge, so the total charge is unchanged
+    from jaxspark import simulate
+
+    fin = simulate(sc, n_steps=3, state=st).state
+    assert np.all(np.isfinite(np.asarray(fin.positions))) and np.all(np.isfinite(np.asarray(fin.counts)))
+    z = np.array([sp.charge_number for sp in sc.species], float)
+
+    def charge(s):
+        return z[np.asarray(s.species)] * np.asarray(s.counts) * np.asarray(s.alive if hasattr(s, "alive") else 1.0)
+
+    q0, q1 = charge(st).sum(), charge(fin).sum()
+    qabs = np.abs(charge(st)).sum()
+    assert abs(q1 - q0) <= 1e-9 * qabs, (q0, q1)
 
 
 def test_toml_equivalent_matches_the_defaults():

@@ -58,6 +58,15 @@ def test_gaussian_drift_diffusion_1e4_particles():
     print("1e4 gaussian: variance rel err", got["variance"] / want["variance"] - 1)
 
 
+def test_gaussian_drift_axisym_small():
+    """Axisymmetric drift-diffusion in the default set: a 15 x 15 lattice in (r, z) with the
+    axis reflection; centroid to 1e-3 of the drift, count and charge to round-off, per-axis
+    variance within 5 % (the 25 x 25 slow test: 2 %)."""
+    sc = scenes.get("gaussian-drift", geometry="axisym", n_per_axis=15)
+    got, want = _check_gaussian(sc, 0.05)
+    print("axisym 15x15 gaussian: variance rel err", got["variance"] / want["variance"] - 1)
+
+
 @pytest.mark.slow
 def test_gaussian_drift_axisym():
     sc = scenes.get("gaussian-drift", geometry="axisym", n_per_axis=25)
@@ -149,8 +158,21 @@ def test_avalanche_morrow_lowke_exact_growth_and_charge():
     want = sc.analytic(float(res.state.time))
     assert want["nu_eff"] == pytest.approx(2.680e9, rel=1e-3)
     got = measure(sc, res.state)["totals"]
+    # the numerics against the model they integrate (exact in the step's exponential form)
     np.testing.assert_allclose(got, want["totals"], rtol=1e-9)
     assert math.exp(want["nu_eff"] * 1e-9) == pytest.approx(14.58, rel=2e-3)
+    # the growth against the literature's tabulated coefficients at 50 kV/cm, N = 2.5e19 cm^-3
+    # (Morrow & Lowke 1997 as tabulated in air.md: |W_e| = 2.190e7 cm/s, alpha = 133.4,
+    # eta2 = 10.86, eta3 = 0.164 1/cm; 4 digits: rtol 2e-3 on exp(2.68)):
+    # N_e = N_e0 e^(nu t), N_+ = N_+0 + nu_i N_e0 (e^(nu t) - 1)/nu, N_- likewise with nu_a
+    w, a, e2, e3 = 2.190e7, 133.4, 10.86, 0.164
+    nu_i, nu_a = a * w, (e2 + e3) * w
+    nu = nu_i - nu_a
+    t = float(res.state.time)
+    n0 = np.asarray(measure(sc, st0)["totals"])
+    g = (math.exp(nu * t) - 1.0) / nu
+    lit = [n0[0] * math.exp(nu * t), n0[1] + nu_i * n0[0] * g, n0[2] + nu_a * n0[0] * g]
+    np.testing.assert_allclose(got, lit, rtol=2e-3)
     q0 = float(net_charge(sc, st0))
     q = np.asarray(res.observables["net_charge"])
     scale = np.max(np.abs(np.asarray(res.observables["charge"])))
