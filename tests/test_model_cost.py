@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib.util
 import os
 
+import jax
 import pytest
 
 _PATH = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts",
@@ -54,3 +55,49 @@ def test_count_eqns_counts_nested_bodies():
     flat = sa.count_eqns(jax.make_jaxpr(lambda x: jnp.sin(x) * 2.0 + 1.0)(1.0).jaxpr)
     nested = sa.count_eqns(jax.make_jaxpr(f)(1.0).jaxpr)
     assert flat == 3 and nested >= 1 + flat
+
+
+def _clear_compiled():
+    """Drop the cached steppers and compiled chunks so the next run traces afresh."""
+    from jaxspark import run, step
+
+    for f in (step.make_step, run._compiled_init_carry, run._compiled_chunk):
+        f.cache_clear()
+
+
+def test_scene_without_chemistry_never_calls_the_rate_code(monkeypatch):
+    """What a user means by "the compiled step holds only the physics the scene asked for":
+    the drift-only scene (no chemistry) gives bit-identical numbers with every rate-law entry
+    point (Mechanism's rate methods and the rate laws' ``scaled``) made to raise; the same patch makes the scene with
+    chemistry fail (so the patch reaches the code a chemistry step runs)."""
+    import numpy as np
+
+    import jaxspark
+    from jaxspark.chemistry import mechanism
+
+    scs = sa.physics_scenes()
+    drift, chem = scs["drift only"], scs["drift + chemistry"]
+    _clear_compiled()
+    ref = jaxspark.simulate(drift, n_steps=3)
+
+    def boom(*a, **k):
+        raise RuntimeError("chemistry rate code called")
+
+    for name in ("scaled_coefficients", "scaled_rates", "scaled_rate_jacobian", "scaled_rhs",
+                 "rate_coefficients", "reaction_rates", "source", "charge_source"):
+        monkeypatch.setattr(mechanism.Mechanism, name, boom)
+    for cls in (mechanism.MorrowLowke, mechanism.Constant, mechanism.Arrhenius):
+        monkeypatch.setattr(cls, "scaled", boom)
+    _clear_compiled()
+    try:
+        got = jaxspark.simulate(drift, n_steps=3)
+        for a, b in zip(jax.tree_util.tree_leaves(ref.state), jax.tree_util.tree_leaves(got.state)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        for k in ref.observables:
+            np.testing.assert_array_equal(np.asarray(ref.observables[k]),
+                                          np.asarray(got.observables[k]), err_msg=k)
+        with pytest.raises(RuntimeError, match="chemistry rate code called"):
+            jaxspark.simulate(chem, n_steps=1)
+    finally:
+        monkeypatch.undo()
+        _clear_compiled()
