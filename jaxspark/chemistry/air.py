@@ -89,7 +89,7 @@ def _window(td0, half=BLEND_HALF_WIDTH):
 # except eta2_clamp, whose window starts at the zero of the low branch (eta2 = 0 below it)
 BLEND_WINDOWS = {
     "drift_2.6Td": _window(2.6),
-    "drift_10Td": _window(10.0),
+    "drift_10Td": _window(10.0, 2 * BLEND_HALF_WIDTH),  # wider: keeps |W_e| increasing across the step
     "drift_200Td": _window(200.0),
     "alpha_150Td": _window(150.0),
     "eta2_clamp": (_TD_ETA2_ZERO, _TD_ETA2_ZERO * math.exp(_CLAMP_WIDTH)),
