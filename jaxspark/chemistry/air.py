@@ -4,6 +4,9 @@ Everything here is SI in and out: E = |E| in V/m, N (gas number density) in m^-3
 m/s, diffusion in m^2/s, Townsend coefficients in 1/m, mobilities in m^2/(V s), two-body rate
 coefficients in m^3/s. Arrays broadcast; every function is pure, jit/vmap/grad-able and safe in
 float32 (the fits are written in E/N in Td, so no intermediate leaves the float32 range).
+``morrow_lowke`` is C2 in E/N: the published branch switches are blended over narrow windows
+(BLEND_WINDOWS; within 0.5 % of the fit, half the step at its two steps: docs/coefficients.md);
+``morrow_lowke_raw`` is the fit as published.
 
 Sources
 -------
