@@ -124,7 +124,13 @@ def _check(loss, names, theta0=None, modes=("reverse", "forward"), label=""):
     return out, ref
 
 
-@pytest.mark.parametrize("name", scenes.names())
+# scenes whose check costs > ~30 s of CPU (chemistry, the leader tip's momentum transport and
+# ring field): slow set; every other registered scene, including any added later, runs by default
+SLOW_SCENES = ("avalanche", "leader-tip")
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_SCENES
+                                  else n for n in scenes.names()])
 def test_every_param_of_every_scene(name):
     """Reverse and forward mode against converged central differences, every params entry."""
     sc = scenes.get(name, **SMALL.get(name, {}))
@@ -136,9 +142,65 @@ def test_every_param_of_every_scene(name):
                                atol=1e-12 * np.abs(out["reverse"]).max())
 
 
+@pytest.mark.slow
 def test_avalanche_default_chemistry_forward_mode():
     """The avalanche's default chemistry_method ("exponential") in forward mode."""
     sc = scenes.get("avalanche", n_per_axis=3, t_end=4e-11)
     assert sc.solver.chemistry_method == "exponential"
     loss, names, _ = _loss_and_names(sc, DT["avalanche"])
     _check(loss, names, modes=("forward",), label="avalanche/exponential")
+
+
+@pytest.mark.slow
+def test_through_calibrate_build_problem():
+    """The gradient jaxspark.calibrate's problem returns (its compiled vg, forward mode here)
+    equals converged central differences of its own loss, and reverse mode agrees."""
+    sc = scenes.get("avalanche", n_per_axis=1, chemistry_substeps=1, t_end=1e-9,
+                    chemistry_method="rosenbrock")
+    times = np.arange(1, 4) * 1e-9 / 3
+    data = [cal.Series("counts", times, np.full(3, 1e9), np.full(3, 1e8), species="e",
+                       transform="log")]
+    fit = {"ionization": {"targets": "ionization", "bounds": (0.1, 10.0)},
+           "mobility": {"targets": "log_mobility.e", "bounds": (0.1, 10.0)}}
+    grads = {}
+    for mode in ("forward", "reverse"):
+        prob = cal.build_problem(sc, data, fit, t_end=1e-9, dt=1e-9 / 3, mode=mode)
+        th = jnp.asarray(prob.theta0) + jnp.array([0.1, -0.05])
+        grads[mode] = np.asarray(prob.vg(th)[1])
+    loss = lambda t: prob.vg(t)[0]  # noqa: E731
+    fd = [np.array([(float(loss(th + h * e)) - float(loss(th - h * e))) / (2 * h)
+                    for e in np.eye(2)]) for h in H]
+    ref = (4 * fd[1] - fd[0]) / 3
+    assert np.all(np.abs(fd[0] - fd[1]) <= 1e-4 * np.abs(ref))
+    for mode, g in grads.items():
+        np.testing.assert_allclose(g, ref, rtol=RTOL, err_msg=mode)
+
+
+def test_ensemble_mean_gradient_is_mean_of_member_gradients():
+    """jaxspark.ensemble runs the members the calibrate rollout runs (same final positions);
+    the gradient of the ensemble mean of the loss (vmapped over the members' initial states)
+    equals the mean of the members' gradients, each checked against central differences."""
+    from jaxspark.ensemble import ensemble
+
+    name, dt = "gaussian-drift", DT["gaussian-drift"]
+    sc = scenes.get(name, **SMALL[name])
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    states = [sc.initial_state(k) for k in keys]
+    # jitter each member so they differ (the lattice scene ignores the key)
+    states = [s._replace(positions=s.positions + 1e-7 * i) for i, s in enumerate(states)]
+    res = ensemble(sc, states=states, dt=dt, n_steps=N_STEPS, shard=False)
+    member = []
+    for i, st in enumerate(states):
+        loss, names, _ = _loss_and_names(sc, dt, state=st)
+        ss, _, sch, nbrs = _setup(sc, dt, N_STEPS, st)
+        fs, _, _ = cal.schedule_rollout(ss, st, sc.default_params(), sch.t_stop, nbrs)
+        np.testing.assert_allclose(np.asarray(res.states.positions[i]), np.asarray(fs.positions),
+                                   rtol=1e-12, atol=1e-18)
+        member.append(loss)
+    th = jnp.zeros(len(names))
+    g_members = [np.asarray(jax.grad(f)(th)) for f in member]
+    g_mean = np.asarray(jax.grad(lambda t: sum(f(t) for f in member) / len(member))(th))
+    np.testing.assert_allclose(g_mean, np.mean(g_members, 0), rtol=1e-12,
+                               atol=1e-14 * np.abs(g_mean).max())
+    out, _ = _check(lambda t: sum(f(t) for f in member) / len(member), names,
+                    modes=("reverse",), label="ensemble mean")
