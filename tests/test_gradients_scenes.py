@@ -204,3 +204,19 @@ def test_ensemble_mean_gradient_is_mean_of_member_gradients():
                                atol=1e-14 * np.abs(g_mean).max())
     out, _ = _check(lambda t: sum(f(t) for f in member) / len(member), names,
                     modes=("reverse",), label="ensemble mean")
+
+
+@pytest.mark.slow
+def test_leader_tip_late_window_is_well_conditioned():
+    """The leader tip (n = 46, its own 1 ns step) after 190 steps, where the rollout's
+    sensitivities have grown by ~e^27 (e-folding ~7 ns, docs/gradients.md): the last 10 steps
+    restarted from the (undifferentiated) state after 190 steps are well conditioned:
+    reverse and forward mode equal converged central differences to 1e-6."""
+    sc = scenes.get("leader-tip")
+    dt = 1e-9
+    ss, st, sch, nbrs = _setup(sc, dt, 190)
+    late, _, _ = jax.jit(lambda s: cal.schedule_rollout(ss, s, sc.default_params(), sch.t_stop,
+                                                        nbrs, checkpoint="none"))(st)
+    late = late._replace(time=jnp.zeros_like(late.time)) if hasattr(late, "time") else late
+    loss, names, _ = _loss_and_names(sc, dt, n_steps=10, state=late)
+    _check(loss, names, label="leader-tip steps 191-200")
