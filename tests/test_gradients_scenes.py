@@ -46,6 +46,8 @@ def _setup(scene, dt, n_steps, state=None):
     sch = cal.make_schedule(scene, n_steps * dt, dt=dt)
     ss = cal.schedule_scene(scene, sch)
     nbrs = make_step(ss).neighbors(state, 1.0)
+    # a restarted state: the same steps, after its own time
+    sch = sch._replace(t_stop=sch.t_stop + float(state.time)) if float(state.time) else sch
     return ss, state, sch, nbrs
 
 
@@ -217,6 +219,5 @@ def test_leader_tip_late_window_is_well_conditioned():
     ss, st, sch, nbrs = _setup(sc, dt, 190)
     late, _, _ = jax.jit(lambda s: cal.schedule_rollout(ss, s, sc.default_params(), sch.t_stop,
                                                         nbrs, checkpoint="none"))(st)
-    late = late._replace(time=jnp.zeros_like(late.time)) if hasattr(late, "time") else late
     loss, names, _ = _loss_and_names(sc, dt, n_steps=10, state=late)
     _check(loss, names, label="leader-tip steps 191-200")
