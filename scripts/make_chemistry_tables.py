@@ -37,7 +37,7 @@ PROVENANCE = (
 
 
 def main() -> None:
-    c = air.morrow_lowke(E, N0)
+    c = air.morrow_lowke_raw(E, N0)  # the published fit (morrow_lowke is its smooth blend)
     alpha = np.asarray(c.alpha)
     eta = np.asarray(c.eta)  # eta2 + eta3 at N0
     mu = np.asarray(c.mobility_electron)

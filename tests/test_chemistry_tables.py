@@ -29,7 +29,7 @@ def test_packaged_tables_reproduce_the_fits():
     d = tables.read_afivo_table(AIR_TABLE_AFIVO, "efield[V/m]_vs_dif[m2/s]", gas_number_density=N0)
     eta = tables.read_afivo_table(AIR_TABLE_AFIVO, "efield[V/m]_vs_eta[1/m]", gas_number_density=N0)
     td_n = np.asarray(a.td)
-    c_nodes = air.morrow_lowke(td_n * 1e-21 * N0, N0)
+    c_nodes = air.morrow_lowke_raw(td_n * 1e-21 * N0, N0)  # the tables hold the published fit
     np.testing.assert_allclose(np.asarray(a(td_n)) * N0, c_nodes.alpha, rtol=1e-8)
     np.testing.assert_allclose(np.asarray(mu(td_n)) / N0, c_nodes.mobility_electron, rtol=1e-8)
     np.testing.assert_allclose(np.asarray(d(td_n)) / N0, c_nodes.diffusion, rtol=1e-8)
@@ -48,7 +48,7 @@ def test_packaged_tables_reproduce_the_fits():
 
     td = np.geomspace(10.5, 990.0, 3000)
     td = td[_away_from_kinks(td)]
-    c = air.morrow_lowke(td * 1e-21 * N0, N0)
+    c = air.morrow_lowke_raw(td * 1e-21 * N0, N0)
     assert np.max(np.abs(np.asarray(a(td)) * N0 / c.alpha - 1)) < 1e-5
     assert np.max(np.abs(np.asarray(mu(td)) / N0 / c.mobility_electron - 1)) < 1e-5
     assert np.max(np.abs(np.asarray(d(td)) / N0 / c.diffusion - 1)) < 1e-5
