@@ -36,9 +36,9 @@ MUTATIONS = {
         ["tests/test_transport.py", "tests/test_step.py"],
     ),
     "laplacian_factor_2": (
-        "jaxspark/sph.py",
-        "flux = 2.0 * dkj * F * (m[ctx.k] * vol[ctx.j] - m[ctx.j] * vol[ctx.k])",
-        "flux = 4.0 * dkj * F * (m[ctx.k] * vol[ctx.j] - m[ctx.j] * vol[ctx.k])",
+        "jaxspark/sph_engine.py",
+        "flux = 2.0 * dkj * F * (counts[pg.k] * volumes[pg.j] - counts[pg.j] * volumes[pg.k])",
+        "flux = 4.0 * dkj * F * (counts[pg.k] * volumes[pg.j] - counts[pg.j] * volumes[pg.k])",
         ["tests/test_sph.py", "tests/test_step_validation.py"],
     ),
     "ring_kernel_parameter_1e-4": (
@@ -67,9 +67,9 @@ MUTATIONS = {
     ),
     "axis_reflection_removed": (
         "jaxspark/step.py",
-        "return pos.at[:, 0].set(jnp.abs(pos[:, 0]))",
-        "return pos",
-        ["tests/test_step_validation.py", "tests/test_step.py"],
+        "        pos = pos.at[:, 0].set(jnp.abs(pos[:, 0]))\n",
+        "",
+        ["tests/test_axis_reflection.py", "tests/test_step_validation.py"],
     ),
 }
 
