@@ -7,7 +7,7 @@ error against scipy Radau (rtol 1e-10, atol 1e-6 m^-3, solved as one block syste
 first ``--n-ref`` particles; we report the max and the median over those particles.
 
 Timing: each jitted setting is compiled first (compile time recorded separately), then the
-best of ``--repeat`` runs. The scipy baseline is a plain Python loop of solve_ivp(Radau)
+median of ``--repeat`` runs (scripts/_bench.py). The scipy baseline is a plain Python loop of solve_ivp(Radau)
 over particles (numpy right-hand side and analytic Jacobian, rtol in a sweep), run on
 ``--n-scipy`` particles and extrapolated linearly per particle (said so in the JSON).
 
@@ -17,11 +17,7 @@ The machine is shared: timings are noisy (x2 run to run is normal here).
 
 from __future__ import annotations
 
-import argparse
-import datetime
-import json
 import os
-import platform
 import sys
 import time
 
@@ -31,108 +27,37 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from scipy.integrate import solve_ivp  # noqa: E402
-from scipy.sparse import block_diag  # noqa: E402
 
-from jaxspark.chemistry import air, get_mechanism, integrate  # noqa: E402
+from jaxspark.chemistry import get_mechanism, integrate  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-MECH = get_mechanism("air_morrow_lowke")
-N_GAS = 2.5e25
-T_GAS = 300.0
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
 
-
-def conditions(P, seed=0):
-    rng = np.random.default_rng(seed)
-    n0 = 10 ** rng.uniform(12, 21, (P, 3))
-    E = rng.uniform(1e6, 1.5e7, P)
-    return n0, E
-
-
-def coefficients(E):
-    """Per-particle SI coefficients of the 6 reactions (numpy), for the scipy baseline."""
-    c = air.morrow_lowke(E, N_GAS)
-    W = np.asarray(c.drift_velocity)
-    nu_i = np.asarray(c.alpha) * W
-    nu_a = np.asarray(c.eta) * W
-    kd = 1.24e-17 * np.exp(-((179.0 / (8.8 + np.asarray(c.reduced_field))) ** 2)) * N_GAS
-    return nu_i, nu_a, np.full_like(nu_i, air.BETA_ELECTRON_ION), np.full_like(nu_i, air.BETA_ION_ION), kd
-
-
-def radau_one(n0, nu_i, nu_a, bei, bii, kd, dt, rtol, atol=1e-6):
-    """What a user would write: one solve_ivp(Radau) per particle."""
-    def f(t, y):
-        e, p, q = y
-        return [nu_i * e - nu_a * e - bei * e * p + kd * q,
-                nu_i * e - bei * e * p - bii * p * q,
-                nu_a * e - bii * p * q - kd * q]
-
-    def jac(t, y):
-        e, p, q = y
-        return [[nu_i - nu_a - bei * p, -bei * e, kd],
-                [nu_i - bei * p, -bei * e - bii * q, -bii * p],
-                [nu_a, -bii * q, -bii * p - kd]]
-
-    s = solve_ivp(f, (0.0, dt), n0, method="Radau", rtol=rtol, atol=atol, jac=jac)
-    return s.y[:, -1]
-
-
-def radau_block(n0, E, dt, rtol=1e-10):
-    """Reference: all particles as one block-diagonal system (time rescaled to [0, 1])."""
-    P = n0.shape[0]
-    nu_i, nu_a, bei, bii, kd = coefficients(E)
-
-    def f(t, y):
-        e, p, q = y.reshape(P, 3).T
-        return (dt * np.stack([nu_i * e - nu_a * e - bei * e * p + kd * q,
-                               nu_i * e - bei * e * p - bii * p * q,
-                               nu_a * e - bii * p * q - kd * q], 1)).ravel()
-
-    def jac(t, y):
-        e, p, q = y.reshape(P, 3).T
-        z = np.zeros_like(e)
-        J = np.array([[nu_i - nu_a - bei * p, -bei * e, kd + z],
-                      [nu_i - bei * p, -bei * e - bii * q, -bii * p],
-                      [nu_a + z, -bii * q, -bii * p - kd]]).transpose(2, 0, 1) * dt
-        return block_diag(list(J), format="csc")
-
-    s = solve_ivp(f, (0.0, 1.0), n0.ravel(), method="Radau", rtol=rtol, atol=1e-6, jac=jac)
-    return s.y[:, -1].reshape(P, 3)
-
-
-def err_stats(y, ref):
-    e = np.max(np.abs(np.asarray(y) - ref) / np.abs(ref), axis=1)
-    return float(np.max(e)), float(np.median(e))
+ROOT = B.ROOT
+MECH = get_mechanism(B.CHEM_MECHANISM)
+N_GAS = B.CHEM_N_GAS
+T_GAS = B.CHEM_T_GAS
+conditions, coefficients = B.chem_conditions, B.chem_coefficients
+radau_one, radau_block, err_stats = B.chem_radau_one, B.chem_radau_block, B.chem_err_stats
 
 
 def time_jax(method, P, n0, E, dt, repeat, **kw):
     f = jax.jit(lambda n, e: integrate(MECH, n, e, N_GAS, T_GAS, dt, method=method, **kw))
-    nj, ej = jnp.asarray(n0[:P]), jnp.asarray(E[:P])
-    t = time.perf_counter()
-    y = f(nj, ej).block_until_ready()
-    t_first = time.perf_counter() - t
-    best = np.inf
-    for _ in range(repeat):
-        t = time.perf_counter()
-        y = f(nj, ej).block_until_ready()
-        best = min(best, time.perf_counter() - t)
-    return np.asarray(y), best, t_first - best
+    t = B.timed(f, jnp.asarray(n0[:P]), jnp.asarray(E[:P]), repeat=repeat)
+    return np.asarray(t.result), t.median_s, t.compile_s
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = B.parser(__doc__, B.bench_path("chemistry.json"))
     ap.add_argument("--dt", type=float, default=1e-11)
     ap.add_argument("--sizes", type=str, default="100,1000,10000,100000")
     ap.add_argument("--n-ref", type=int, default=200)
     ap.add_argument("--n-scipy", type=int, default=40)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--quick", action="store_true", help="small sizes, few settings (smoke test)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "benchmarks", "chemistry.json"))
     ap.add_argument("--fig", default=os.path.join(ROOT, "docs", "figures", "chemistry_speed_accuracy.png"))
     a = ap.parse_args(argv)
     sizes = [int(s) for s in a.sizes.split(",")]
     if a.quick:
-        sizes, a.n_ref, a.n_scipy, a.repeat = [100, 1000], 50, 10, 1
+        sizes, a.n_ref, a.n_scipy, a.repeat = [100, 1000], 50, 10, B.MIN_REPEAT
     Pmax = max(sizes)
     n0, E = conditions(max(Pmax, a.n_ref))
     dt = a.dt
@@ -155,24 +80,23 @@ def main(argv=None):
     results = []
     for method, settings in sweeps.items():
         for kw in settings:
-            y, tbest, tcomp = time_jax(method, P_sweep, n0, E, dt, a.repeat, **kw)
+            y, tmed, tcomp = time_jax(method, P_sweep, n0, E, dt, a.repeat, **kw)
             emax, emed = err_stats(y[: a.n_ref], ref)
-            row = dict(method=method, settings=kw, particles=P_sweep, seconds=tbest,
-                       compile_seconds=tcomp, particle_steps_per_second=P_sweep / tbest,
+            row = dict(method=method, settings=kw, particles=P_sweep, seconds=tmed,
+                       compile_seconds=tcomp, particle_steps_per_second=P_sweep / tmed,
                        err_max=emax, err_median=emed,
                        finite=bool(np.all(np.isfinite(y))))
             results.append(row)
-            print(f"{method:12s} {str(kw):34s} {tbest * 1e3:9.2f} ms  err max {emax:.2e} "
+            print(f"{method:12s} {str(kw):34s} {tmed * 1e3:9.2f} ms  err max {emax:.2e} "
                   f"med {emed:.2e}  (compile {tcomp:.1f} s)", flush=True)
 
     # scipy loop on a subset, extrapolated per particle
     nu_i, nu_a, bei, bii, kd = coefficients(E[: a.n_scipy])
     scipy_rows = []
     for rtol in (1e-2, 1e-3, 1e-4, 1e-6, 1e-8):
-        t = time.perf_counter()
-        ys = np.array([radau_one(n0[i], nu_i[i], nu_a[i], bei[i], bii[i], kd[i], dt, rtol)
-                       for i in range(a.n_scipy)])
-        per = (time.perf_counter() - t) / a.n_scipy
+        tl = B.timed(lambda: np.array([radau_one(n0[i], nu_i[i], nu_a[i], bei[i], bii[i], kd[i], dt, rtol)
+                                       for i in range(a.n_scipy)]), warm=False, repeat=a.repeat)
+        ys, per = tl.result, tl.median_s / a.n_scipy
         emax, emed = err_stats(ys, ref[: a.n_scipy])
         scipy_rows.append(dict(rtol=rtol, seconds_per_particle=per, err_max=emax, err_median=emed,
                                particles_timed=a.n_scipy))
@@ -186,14 +110,11 @@ def main(argv=None):
     scaling = []
     for method, kw in scaling_settings.items():
         for P in sizes:
-            if method in ("kvaerno5", "kencarp") and P > 10000 and not a.quick:
-                rep = 1
-            else:
-                rep = a.repeat
-            y, tbest, tcomp = time_jax(method, P, n0, E, dt, rep, **kw)
-            scaling.append(dict(method=method, settings=kw, particles=P, seconds=tbest,
-                                particle_steps_per_second=P / tbest, compile_seconds=tcomp))
-            print(f"scaling {method:12s} P={P:7d} {tbest:8.3f} s  {P / tbest:.3e} particle-steps/s",
+            rep = a.repeat
+            y, tmed, tcomp = time_jax(method, P, n0, E, dt, rep, **kw)
+            scaling.append(dict(method=method, settings=kw, particles=P, seconds=tmed,
+                                particle_steps_per_second=P / tmed, compile_seconds=tcomp))
+            print(f"scaling {method:12s} P={P:7d} {tmed:8.3f} s  {P / tmed:.3e} particle-steps/s",
                   flush=True)
     sp = scipy_rows
     for P in sizes:
@@ -229,12 +150,7 @@ def main(argv=None):
         print(f"speed-up vs scipy at equal error (P={P_sweep}): {s['method']:12s} {str(s['settings']):34s}"
               f" err {s['err_max']:.1e}  x{s['speedup']:.0f}  ({s['note']})")
 
-    machine = dict(cpu_count=os.cpu_count(), platform=platform.platform(),
-                   processor=platform.processor(), python=sys.version.split()[0],
-                   jax=jax.__version__, devices=[str(d) for d in jax.devices()],
-                   date=datetime.datetime.now().isoformat(timespec="seconds"),
-                   load_average=os.getloadavg() if hasattr(os, "getloadavg") else None,
-                   note="shared 2-core machine, other jobs running: timings noisy (x2 normal)")
+    machine = dict(B.machine(), note="shared 2-core machine, other jobs running: timings noisy (x2 normal)")
     out = dict(
         description=__doc__,
         problem=dict(mechanism="air_morrow_lowke", dt=dt, E_range=[1e6, 1.5e7],
@@ -246,11 +162,10 @@ def main(argv=None):
         sweep=results, scipy_loop=sp,
         scipy_note=f"plain per-particle loop timed on {a.n_scipy} particles, extrapolated linearly",
         scaling=scaling, equal_error_speedup=speedups, machine=machine,
+        timing_statistic=B.STATISTIC, repeats=a.repeat,
         wall_seconds=time.time() - t0,
     )
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    with open(a.out, "w") as fh:
-        json.dump(out, fh, indent=1)
+    B.write_json(a.out, out, indent=1)
     print(f"wrote {a.out}")
     plot(out, a.fig)
     print(f"wrote {a.fig}")

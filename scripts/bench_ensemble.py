@@ -15,9 +15,7 @@ docs/figures/ensemble_throughput.png.
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -28,29 +26,12 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-OUT_JSON = os.path.join(ROOT, "docs", "benchmarks", "ensemble.json")
-FIG = os.path.join(ROOT, "docs", "figures", "ensemble_throughput.png")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
 
-
-from bench_grad import machine  # noqa: E402  (same machine record as the gradient benchmark)
-
-
-def best_of(fn, repeat=2):
-    """(best wall s, best CPU s) over ``repeat`` calls."""
-    best, cpu = math.inf, math.inf
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-        cpu = min(cpu, time.process_time() - c0)
-    return best, cpu
-
-
-def timed_once(fn):
-    t0, c0 = time.perf_counter(), time.process_time()
-    jax.block_until_ready(fn())
-    return time.perf_counter() - t0, time.process_time() - c0
+ROOT = B.ROOT
+OUT_JSON = B.bench_path("ensemble.json")
+FIG = os.path.join(B.FIG_DIR, "ensemble_throughput.png")
 
 
 def profile_step(sc, state, params, reps: int = 20) -> dict:
@@ -72,9 +53,7 @@ def profile_step(sc, state, params, reps: int = 20) -> dict:
 
     out = {}
     for name, f in (("field", fields), ("step", steps)):
-        fn = jax.jit(f)
-        jax.block_until_ready(fn(state))
-        out[f"{name}_cpu_ms"] = 1e3 * best_of(lambda: fn(state), reps)[1] / 50
+        out[f"{name}_cpu_ms"] = 1e3 * B.timed(jax.jit(f), state, repeat=reps).cpu_median_s / 50
     out["field_share_of_step"] = out["field_cpu_ms"] / out["step_cpu_ms"]
     out["pairs"] = int(state.positions.shape[0]) ** 2
     out["field_cpu_ns_per_pair"] = 1e6 * out["field_cpu_ms"] / out["pairs"]
@@ -86,7 +65,7 @@ def main(argv=None) -> int:
     from jaxspark.ensemble import _stack_states, member_keys
     from jaxspark.run import rollout, simulate
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = B.parser(__doc__, OUT_JSON)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--members", type=int, nargs="*", default=[1, 4, 16, 64, 256])
     ap.add_argument("--dt", type=float, default=1e-9)
@@ -106,25 +85,23 @@ def main(argv=None) -> int:
     prof = profile_step(sc, states[0], params)
     print(json.dumps({"profile": prof}), flush=True)
     single = jax.jit(lambda st: rollout(sc, st, params, T, t_stop=t_end))
-    t0 = time.perf_counter()
-    jax.block_until_ready(single(states[0]))
-    single_compile = time.perf_counter() - t0
-    t_single, c_single = best_of(lambda: single(states[0]))
+    ts = B.timed(single, states[0], repeat=args.repeat)
+    single_compile, t_single, c_single = ts.first_call_s, ts.median_s, ts.cpu_median_s
     simulate(sc, params, t_end=t_end, state=states[0])  # compile once
     rows = []
     for M in args.members:
         batch = _stack_states(states[:M])
         pb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (M,) + jnp.shape(a)), params)
         fn = jax.jit(jax.vmap(lambda st, p: rollout(sc, st, p, T, t_stop=t_end)))
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(batch, pb))
-        comp = time.perf_counter() - t0
-        t_ens, c_ens = best_of(lambda: fn(batch, pb))
+        te = B.timed(fn, batch, pb, repeat=args.repeat)
+        out, comp, t_ens, c_ens = te.result, te.first_call_s, te.median_s, te.cpu_median_s
         # sequential: every member through the one compiled single-member function
-        t_seq, c_seq = timed_once(lambda: [single(states[i]) for i in range(M)])
+        tq = B.timed(lambda: [single(states[i]) for i in range(M)], warm=False, repeat=args.repeat)
+        t_seq, c_seq = tq.median_s, tq.cpu_median_s
         # sequential jaxspark.simulate (same scene: compiled once above)
-        t_sim, c_sim = timed_once(lambda: [simulate(sc, params, t_end=t_end, state=states[i]).state
-                                           for i in range(M)])
+        tm = B.timed(lambda: [simulate(sc, params, t_end=t_end, state=states[i]).state
+                              for i in range(M)], warm=False, repeat=args.repeat)
+        t_sim, c_sim = tm.median_s, tm.cpu_median_s
         # same numbers: member 0 of the batch vs its own single run
         s0, o0 = single(states[0])
         same = float(np.max(np.abs(np.asarray(out[1]["power"][0]) - np.asarray(o0["power"]))))
@@ -140,7 +117,8 @@ def main(argv=None) -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     out = {"description": "ensemble throughput (scripts/bench_ensemble.py)",
-           "machine": machine(), "scene": "leader-tip n=46 (net), fixed dt",
+           "machine": B.machine(), "timing_statistic": B.STATISTIC,
+           "repeats": args.repeat, "scene": "leader-tip n=46 (net), fixed dt",
            "dt_s": args.dt, "steps": T, "initial_states_s": t_states,
            "single_compile_s": single_compile, "single_run_s": t_single,
            "single_run_cpu_s": c_single,
@@ -150,9 +128,7 @@ def main(argv=None) -> int:
                     "a shared machine). The per-member work is dominated by the O(n^2) ring "
                     "field (profile.field_share_of_step), which vmap batches but cannot remove, "
                     "so on a CPU the ceiling is ~1/(1 - field share) x the cores XLA uses.")}
-    os.makedirs(os.path.dirname(OUT_JSON), exist_ok=True)
-    with open(OUT_JSON, "w") as fh:
-        json.dump(out, fh, indent=1)
+    B.write_json(args.out, out, indent=1)
     import matplotlib
 
     matplotlib.use("Agg")

@@ -13,60 +13,28 @@ Measures, in one run on this machine:
   jax.checkpoint (the default) and without it, peak RSS growth, and time;
 - a row-block-size sweep at N = 1e4 (float32, 3d).
 Timings on a shared 2-core machine are noisy (other jobs run beside this one): each entry is the
-minimum over repeats, and the load average is recorded. Run: python scripts/bench_field.py [--quick]
+median over repeats (scripts/_bench.py), and the load average is recorded. Run: python scripts/bench_field.py [--quick]
 """
 
 from __future__ import annotations
 
-import argparse
-import datetime
-import json
 import os
-import platform
 import resource
-import time
-from pathlib import Path
+import sys
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "docs" / "benchmarks" / "field_direct.json"
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
 
-
-def _machine():
-    import jax
-
-    cpu = "unknown"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu_count": os.cpu_count(),
-        "cpu": cpu,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "load_average_start": os.getloadavg(),
-    }
+ROOT = B.ROOT
+OUT = B.bench_path("field_direct.json")
 
 
 def _peak_flops(dtype, n=2048, reps=5):
+    """Peak FLOP/s of a numpy n^3 matmul: the fastest of ``reps`` (a peak, not a typical time)."""
     a = np.random.default_rng(0).standard_normal((n, n)).astype(dtype)
-    a @ a
-    best = min(_timeit(lambda: a @ a) for _ in range(reps))
-    return 2.0 * n**3 / best
-
-
-def _timeit(f):
-    t = time.perf_counter()
-    f()
-    return time.perf_counter() - t
+    return 2.0 * n**3 / B.timed(lambda: a @ a, repeat=reps).min_s
 
 
 def _setup(jax, jnp, geometry, n, dtype, seed=0):
@@ -94,15 +62,9 @@ def _flops_per_pair(jax, jnp, direct, model, d, dtype, length):
 
 
 def _time_field(jax, fn, budget_s=1.5, max_reps=3):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())  # compile + first run
-    first = time.perf_counter() - t0
-    ts = []
-    while len(ts) < max_reps and (sum(ts) < budget_s or len(ts) < 1):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t)
-    return min(ts), float(np.median(ts)), first - min(ts), len(ts)
+    """(median s, repeats, compile s) of ``fn()`` (scripts/_bench.timed)."""
+    t = B.timed(fn, repeat=max_reps, budget_s=budget_s)
+    return t.median_s, t.repeats, t.compile_s
 
 
 def make_custom_vjp_field(jax, jnp, model, length, block):
@@ -163,11 +125,7 @@ def make_custom_vjp_field(jax, jnp, model, length, block):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes only (smoke run)")
-    ap.add_argument("--out", default=str(OUT))
-    ap.add_argument("--sections", default="timings,accuracy,gradient,blocks",
-                    help="comma list; sections not run are kept from an existing --out file")
+    ap = B.parser(__doc__, OUT, sections="timings,accuracy,gradient,blocks")
     args = ap.parse_args(argv)
     sections = set(args.sections.split(","))
 
@@ -180,11 +138,13 @@ def main(argv=None):
     from jaxspark.field.pair import resolve_pair_model
 
     res = {}
-    if Path(args.out).exists() and sections != {"timings", "accuracy", "gradient", "blocks"}:
-        res = json.loads(Path(args.out).read_text())
-    res.update({"machine": _machine(), "notes": __doc__})
+    if sections != {"timings", "accuracy", "gradient", "blocks"}:
+        res = B.load_json(args.out)
+    m = B.machine()
+    m["load_average_start"] = m["load_average"]
+    res.update({"machine": m, "timing_statistic": B.STATISTIC, "notes": __doc__})
     peak32, peak64 = _peak_flops(np.float32), _peak_flops(np.float64)
-    res["peak_flops"] = {"float32": peak32, "float64": peak64, "method": "numpy 2048^3 matmul, best of 5"}
+    res["peak_flops"] = {"float32": peak32, "float64": peak64, "method": "numpy 2048^3 matmul, fastest of 5 (a peak)"}
     print(f"peak numpy matmul: {peak32 / 1e9:.1f} GFLOP/s float32, {peak64 / 1e9:.1f} float64", flush=True)
 
     sizes = {  # capped so the whole script stays within a few minutes on 2 shared cores
@@ -208,18 +168,19 @@ def main(argv=None):
             fpp_cache[key] = _flops_per_pair(jax, jnp, direct, model, x.shape[1], dtype, length)
         fpp, tpp = fpp_cache[key]
         fn = jax.jit(lambda p, c: direct.direct_sum(model, p, p, c, length))
-        tmin, tmed, compile_s, reps = _time_field(jax, lambda: fn(x, q), budget_s=1.5 if n < 20000 else 0.1)
-        pairs = n * n / tmin
+        tmed, reps, compile_s = _time_field(jax, lambda: fn(x, q), budget_s=1.5 if n < 20000 else 0.1,
+                                            max_reps=args.repeat)
+        pairs = n * n / tmed
         peak = peak32 if dname == "float32" else peak64
         row = {
             "geometry": geometry, "dtype": dname, "n": n, "softening": label or (kernel or ("alpha" if softening else "coulomb")),
             "h": h if kernel else None, "block": direct.default_block(n, n, jnp.dtype(dtype).itemsize),
-            "time_s": tmin, "time_median_s": tmed, "repeats": reps, "compile_s": compile_s,
+            "time_s": tmed, "time_median_s": tmed, "statistic": B.STATISTIC, "repeats": reps, "compile_s": compile_s,
             "pairs_per_s": pairs, "xla_flops_per_pair": fpp, "transcendentals_per_pair": tpp,
             "fraction_of_peak": fpp * pairs / peak,
         }
         rows.append(row)
-        print(f"{geometry:6s} {dname} N={n:6d} {row['softening']:8s} {tmin:8.4f} s  {pairs / 1e9:6.3f} G pairs/s  "
+        print(f"{geometry:6s} {dname} N={n:6d} {row['softening']:8s} {tmed:8.4f} s  {pairs / 1e9:6.3f} G pairs/s  "
               f"{100 * row['fraction_of_peak']:5.1f} % peak  (block {row['block']}, compile {compile_s:.1f} s)", flush=True)
         return row
 
@@ -267,11 +228,8 @@ def _gradient_section(jax, jnp, direct, resolve_pair_model, quick):
                "argument_bytes": int(mem.argument_size_in_bytes), "output_bytes": int(mem.output_size_in_bytes)}
         if ck:  # running the un-checkpointed gradient at 1e4 needs the N^2 residuals: compile only
             rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-            jax.block_until_ready(comp(x, q))
-            t = min(_timeit(lambda: jax.block_until_ready(comp(x, q))) for _ in range(2))
-            fwd = jax.jit(loss).lower(x, q).compile()
-            jax.block_until_ready(fwd(x, q))
-            tf = min(_timeit(lambda: jax.block_until_ready(fwd(x, q))) for _ in range(2))
+            t = B.timed(comp, x, q).median_s
+            tf = B.timed(jax.jit(loss).lower(x, q).compile(), x, q).median_s
             row.update(time_s=t, forward_time_s=tf, grad_over_forward=t / tf,
                        peak_rss_growth_bytes=(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) * 1024)
         grad_rows["checkpoint" if ck else "no_checkpoint"] = row
@@ -281,7 +239,7 @@ def _gradient_section(jax, jnp, direct, resolve_pair_model, quick):
     comp = jax.jit(jax.grad(lambda p, c: jnp.sum(fcv(p, c) ** 2), argnums=(0, 1))).lower(x, q).compile()
     ref = jax.jit(jax.grad(lambda p, c: jnp.sum(direct.direct_sum(model, p, p, c, h) ** 2), argnums=(0, 1)))(x, q)
     got = comp(x, q)
-    t = min(_timeit(lambda: jax.block_until_ready(comp(x, q))) for _ in range(2))
+    t = B.timed(comp, x, q).median_s
     grad_rows["custom_vjp"] = {
         "n": n, "temp_bytes": int(comp.memory_analysis().temp_size_in_bytes), "time_s": t,
         "grad_over_forward": t / grad_rows["checkpoint"]["forward_time_s"],
@@ -302,9 +260,9 @@ def _blocks_and_targets(jax, jnp, direct, resolve_pair_model, res, args, section
         x, q, h = _setup(jax, jnp, "3d", 10000, jnp.float32)
         for b in (8, 16, 32, 64, 256):
             fn = jax.jit(lambda p, c, b=b: direct.direct_sum(model, p, p, c, h, block=b))
-            tmin, _, _, _ = _time_field(jax, lambda: fn(x, q), budget_s=1.0)
-            sweep.append({"block": b, "time_s": tmin, "pairs_per_s": 1e8 / tmin})
-            print(f"block {b:4d}: {tmin:.3f} s {1e8 / tmin / 1e9:.3f} G pairs/s", flush=True)
+            tmed, _, _ = _time_field(jax, lambda: fn(x, q), budget_s=1.0)
+            sweep.append({"block": b, "time_s": tmed, "pairs_per_s": 1e8 / tmed})
+            print(f"block {b:4d}: {tmed:.3f} s {1e8 / tmed / 1e9:.3f} G pairs/s", flush=True)
         res["block_sweep_3d_float32_n1e4_cubic"] = sweep
         res["block_sweep_load_average"] = os.getloadavg()
 
@@ -318,8 +276,7 @@ def _blocks_and_targets(jax, jnp, direct, resolve_pair_model, res, args, section
         "gradient_memory_bytes": {"target": 6e8, "measured": grad.get("checkpoint", {}).get("temp_bytes")},
     }
     res["machine"]["load_average_end"] = os.getloadavg()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(res, indent=2))
+    B.write_json(args.out, res)
     print(f"wrote {args.out}")
 
 

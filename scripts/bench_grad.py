@@ -26,13 +26,9 @@ Run: /work/venv/bin/python scripts/bench_grad.py [--section study] [--quick]
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import datetime
 import json
-import math
 import os
-import platform
 import sys
 import time
 
@@ -42,44 +38,12 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-OUT_JSON = os.path.join(ROOT, "docs", "benchmarks", "grad.json")
-FIG_DIR = os.path.join(ROOT, "docs", "figures")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
 
-
-def machine() -> dict:
-    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version(), "jax": jax.__version__,
-            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-            "load_average": list(os.getloadavg()),
-            "date": datetime.datetime.now().isoformat(timespec="seconds")}
-
-
-def timed(fn, *args, repeat: int = 3):
-    """(compile + first run seconds, best of ``repeat`` run seconds, result)."""
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return first, best, out
-
-
-def timed_cpu(fn, *args, repeat: int = 3):
-    """(compile + first run wall s, best wall s, best CPU s of this process (all threads))."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best, cpu = math.inf, math.inf
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-        cpu = min(cpu, time.process_time() - c0)
-    return first, best, cpu
+ROOT = B.ROOT
+OUT_JSON = B.bench_path("grad.json")
+FIG_DIR = B.FIG_DIR
 
 
 def field_profile() -> dict:
@@ -98,9 +62,9 @@ def field_profile() -> dict:
         def L(x, ck=ck):
             E = direct_sum(model, x, x, q, 0.0, kind="field", source_h=h, target_h=h, checkpoint=ck)
             return jnp.sum(E * E)
-        f = timed_cpu(jax.jit(L), x, repeat=20)[2]
-        g = timed_cpu(jax.jit(jax.grad(L)), x, repeat=20)[2]
-        j = timed_cpu(jax.jit(lambda x, L=L: jax.jvp(L, (x,), (jnp.ones_like(x),))), x, repeat=20)[2]
+        f = B.timed(jax.jit(L), x, repeat=20).cpu_median_s
+        g = B.timed(jax.jit(jax.grad(L)), x, repeat=20).cpu_median_s
+        j = B.timed(jax.jit(lambda x, L=L: jax.jvp(L, (x,), (jnp.ones_like(x),))), x, repeat=20).cpu_median_s
         key = "block_checkpoint" if ck else "no_block_checkpoint"
         out[key] = {"forward_cpu_ms": 1e3 * f, "grad_cpu_ms": 1e3 * g, "jvp_cpu_ms": 1e3 * j,
                     "grad_over_forward": g / f, "jvp_over_forward": j / f}
@@ -369,11 +333,13 @@ def section_cost(quick: bool) -> dict:
             th = jnp.zeros(2)
             if ck == "step":
                 fwd = jax.jit(loss)
-                c_f, r_f, u_f = timed_cpu(fwd, th)
+                _t = B.timed(fwd, th)
+                c_f, r_f, u_f = _t.compile_s, _t.median_s, _t.cpu_median_s
                 row["forward_s"], row["forward_cpu_s"] = r_f, u_f
                 row["forward_compile_s"] = c_f
                 jf = jax.jit(jax.jacfwd(loss))
-                c_j, r_j, u_j = timed_cpu(jf, th)
+                _t = B.timed(jf, th)
+                c_j, r_j, u_j = _t.compile_s, _t.median_s, _t.cpu_median_s
                 row["jacfwd_s"], row["jacfwd_cpu_s"] = r_j, u_j
                 row["jacfwd_over_forward"] = r_j / r_f
                 row["jacfwd_over_forward_cpu"] = u_j / u_f
@@ -381,7 +347,8 @@ def section_cost(quick: bool) -> dict:
             g = jax.jit(jax.grad(loss))
             comp = g.lower(th).compile()
             row[f"grad_{ck}_temp_MiB"] = comp.memory_analysis().temp_size_in_bytes / 2**20
-            c_g, r_g, u_g = timed_cpu(comp, th)
+            _t = B.timed(comp, th)
+            c_g, r_g, u_g = _t.compile_s, _t.median_s, _t.cpu_median_s
             row[f"grad_{ck}_s"], row[f"grad_{ck}_cpu_s"] = r_g, u_g
         for ck in ("none", "step", "sqrt"):
             if f"grad_{ck}_s" in row:
@@ -454,11 +421,12 @@ def section_crossover(quick: bool) -> dict:
         for mode in ("forward", "reverse"):
             prob = cal.build_problem(sc, data, fit, t_end=1e-9, dt=2e-10, mode=mode)
             th = jnp.asarray(prob.theta0)
-            c, r, _ = timed(prob.vg, th)
+            _t = B.timed(prob.vg, th)
+            c, r = _t.compile_s, _t.median_s
             row[f"{mode}_s"] = r
             row[f"{mode}_compile_s"] = c
         fwd = jax.jit(lambda th: prob.residuals(th)[0])
-        _, r0, _ = timed(fwd, th)
+        r0 = B.timed(fwd, th).median_s
         row["forward_value_s"] = r0
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -478,29 +446,25 @@ SECTIONS = {"study": section_study, "dtmode": section_dtmode, "cost": section_co
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--section", action="append", choices=sorted(SECTIONS))
-    ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    ap = B.parser(__doc__, OUT_JSON, sections=",".join(SECTIONS))
+    ap.add_argument("--section", action="append", choices=sorted(SECTIONS),
+                    help="one section (repeatable; overrides --sections)")
     ap.add_argument("--T", type=int, nargs="*", default=[],
                     help="cost section: rollout lengths (default 100 300 1000 3000 10000)")
     args = ap.parse_args(argv)
     COST_TS[:] = list(args.T)
-    sections = args.section or list(SECTIONS)
-    data = {}
-    if os.path.exists(OUT_JSON):
-        with open(OUT_JSON) as fh:
-            data = json.load(fh)
+    sections = args.section or [s for s in args.sections.split(",") if s]
+    data = B.load_json(args.out)
     data["description"] = "gradients through rollouts (scripts/bench_grad.py)"
-    data["machine"] = machine()
+    data["machine"] = B.machine()
+    data["timing_statistic"] = B.STATISTIC
     for name in sections:
         t0 = time.perf_counter()
         print(f"== {name}", flush=True)
         data[name] = SECTIONS[name](args.quick)
         data[name]["wall_s"] = time.perf_counter() - t0
-        data[name]["machine"] = machine()
-        os.makedirs(os.path.dirname(OUT_JSON), exist_ok=True)
-        with open(OUT_JSON, "w") as fh:
-            json.dump(data, fh, indent=1, default=float)
+        data[name]["machine"] = B.machine()
+        B.write_json(args.out, data, indent=1)
         print(json.dumps({k: v for k, v in data[name].items() if k not in ("series", "rows")},
                          default=float)[:3000], flush=True)
     return 0

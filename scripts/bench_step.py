@@ -17,11 +17,8 @@ jobs (numbers vary ~2x run to run). Sizes are bounded so the whole run takes a f
 
 from __future__ import annotations
 
-import argparse
-import datetime
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -35,6 +32,9 @@ from jaxspark import units  # noqa: E402
 from jaxspark.scene import ExternalField, ParticleSpecies, Scene, Solver, Transport  # noqa: E402
 from jaxspark.state import make_state  # noqa: E402
 from jaxspark import step as stepmod  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
 
 L = 0.01  # m: (r, z) in (0, L) x (-L, L)
 
@@ -73,17 +73,6 @@ def bench_scene(n: int, method: str) -> Scene:
     )
 
 
-def _time(fn, *args, repeats=3):
-    out = fn(*args)
-    jax.block_until_ready(out)
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
-
-
 def measure(n: int, method: str, repeats: int) -> dict:
     sc = bench_scene(n, method)
     st = sc.initial_state()
@@ -101,19 +90,18 @@ def measure(n: int, method: str, repeats: int) -> dict:
     chem_fn = jax.jit(lambda s, en: stepmod.chemistry_stage(sc, s, en, params, dt)[0].counts)
     step_fn = lambda s, nb: stepper.step(s, params, nb)[0].positions  # noqa: E731
 
-    t_c = time.perf_counter()
-    jax.block_until_ready(step_fn(st, nbrs))
-    compile_step = time.perf_counter() - t_c
-    t_step = _time(step_fn, st, nbrs, repeats=repeats)
-    t_field = _time(field_fn, st, repeats=repeats)
-    t_sph = _time(sph_fn, st, nbrs, repeats=repeats)
-    t_chem = _time(chem_fn, st, env, repeats=repeats)
+    ts = B.timed(step_fn, st, nbrs, repeat=repeats)
+    compile_step, t_step = ts.compile_s, ts.median_s
+    t_field = B.timed(field_fn, st, repeat=repeats).median_s
+    t_sph = B.timed(sph_fn, st, nbrs, repeat=repeats).median_s
+    t_chem = B.timed(chem_fn, st, env, repeat=repeats).median_s
     field_share = 3 * t_field / t_step
     sph_share = 3 * t_sph / t_step
     chem_share = t_chem / t_step
     return {
         "n": int(st.positions.shape[0]), "method": method, "step_s": t_step,
-        "compile_step_s": compile_step, "neighbor_allocate_s": t_alloc,
+        "compile_step_s": compile_step, "statistic": B.STATISTIC, "repeats": ts.repeats,
+        "neighbor_allocate_s": t_alloc,
         "field_eval_s": t_field, "sph_env_eval_s": t_sph, "chemistry_s": t_chem,
         "share": {"field": field_share, "sph": sph_share, "chemistry": chem_share,
                   "update_and_rest": max(0.0, 1.0 - field_share - sph_share - chem_share)},
@@ -121,31 +109,22 @@ def measure(n: int, method: str, repeats: int) -> dict:
     }
 
 
-def machine() -> dict:
-    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-            "processor": platform.processor(), "python": platform.python_version(),
-            "jax": jax.__version__, "backend": jax.default_backend(),
-            "date": datetime.datetime.now().isoformat(timespec="seconds"),
-            "load_average": os.getloadavg()}
-
-
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = B.parser(__doc__, B.bench_path("step.json"))
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000, 30000, 100000])
     ap.add_argument("--methods", nargs="+", default=["direct", "tree"])
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, dest="repeat", help="alias of --repeat")
     ap.add_argument("--max-seconds", type=float, default=8.0,
                     help="stop growing N for a method once one step takes longer")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "docs",
-                                                  "benchmarks", "step.json"))
     ap.add_argument("--merge", action="store_true",
                     help="keep the --out json's rows of the methods not run now")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.sizes = [n for n in args.sizes if n <= 1000] or [1000]
     rows = []
     kept, old_notes = [], {}
     if args.merge and os.path.exists(args.out):
-        with open(args.out) as fh:
-            old = json.load(fh)
+        old = B.load_json(args.out)
         kept = [r for r in old.get("rows", []) if r["method"] not in args.methods]
         old_notes = {m: old.get("machines", {}).get(m, old.get("machine")) for m in {r["method"] for r in kept}}
 
@@ -161,22 +140,21 @@ def main(argv=None) -> int:
                 last_decade[method] = {"from_n": int(ns[-2]), "to_n": int(ns[-1]),
                                        "exponent": float(np.log(ts[-1] / ts[-2]) / np.log(ns[-1] / ns[-2]))}
         machines = {m: old_notes.get(m) for m in old_notes}
-        machines.update({m: machine() for m in args.methods})
+        machines.update({m: B.machine() for m in args.methods})
         out = {"benchmark": "step", "scene": "axisym e/M+/M-, Morrow-Lowke chemistry, "
-               "cubic-kernel ring field, point charge", "machine": machine(), "machines": machines,
+               "cubic-kernel ring field, point charge", "machine": B.machine(),
+               "timing_statistic": B.STATISTIC, "machines": machines,
                "rows": all_rows, "scaling_exponent": fits, "scaling_exponent_last_interval": last_decade,
                "note": "step_s: median wall time of one jitted step (3 environment evaluations, "
                        "1 chemistry solve, 2 transport stages); shares are component time x "
                        "calls per step / step time; shared 2-core machine, ~2x noise"}
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as fh:
-            json.dump(out, fh, indent=1)
+        B.write_json(args.out, out, indent=1)
         return fits
 
     fits = {}
     for method in args.methods:
         for n in sorted(args.sizes):
-            row = measure(n, method, args.repeats)
+            row = measure(n, method, args.repeat)
             rows.append(row)
             print(json.dumps(row), flush=True)
             fits = write()  # after every size: a killed run keeps what it measured

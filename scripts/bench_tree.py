@@ -37,13 +37,9 @@ The machine may be shared: the load average is recorded and timings are then noi
 
 from __future__ import annotations
 
-import argparse
-import datetime
 import json
 import math
 import os
-import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -58,6 +54,9 @@ from jaxspark.field import electric_field  # noqa: E402
 from jaxspark.field import tree as T  # noqa: E402
 from jaxspark.field.pair import coulomb_constant, point_field_factor, resolve_pair_model  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 MM = 1e-3
 QE = 1e-15
@@ -69,17 +68,7 @@ N_TARGETS = 2000  # sampled targets of the exact reference at large N
 
 
 def machine() -> dict:
-    return {
-        "cpu_count": os.cpu_count(),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "python": sys.version.split()[0],
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "loadavg": list(os.getloadavg()),
-        "note": "shared machine: other jobs were running; timings are noisy",
-    }
+    return {**B.machine(), "note": "shared machine: other jobs were running; timings are noisy"}
 
 
 def rel_err(a, b):
@@ -127,14 +116,9 @@ def cloud(geometry, dist, n, seed=0):
 
 
 def timeit(fn, repeats):
-    fn()  # warm-up (compiles)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        jax.block_until_ready(out)
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts), out
+    """(median s of ``repeats`` (>= 3) calls after a compiling one, result): scripts/_bench.timed."""
+    t = B.timed(fn, repeat=repeats)
+    return t.median_s, t.result
 
 
 # ------------------------------------------------------------------------------------------------
@@ -476,8 +460,7 @@ def figure(curve_sets, rows, path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="N <= 1e4, fewer curve points")
+    ap = B.parser(__doc__, B.bench_path("tree.json"))
     ap.add_argument("--sizes", type=float, nargs="*", default=None, help="3d sizes (default 1e3 1e4 1e5 1e6)")
     ap.add_argument("--axis-sizes", type=float, nargs="*", default=None, help="axisym sizes (default 1e3 1e4 1e5)")
     ap.add_argument("--reuse-error-table", action="store_true",
@@ -487,7 +470,6 @@ def main(argv=None):
                          "(the direct sum did not change; at 1e5 it takes minutes)")
     ap.add_argument("--keep-geometry", choices=("3d", "axisym"), default=None,
                     help="copy the timing rows of this geometry from the existing --out json instead of running them")
-    ap.add_argument("--out", default=str(ROOT / "docs/benchmarks/tree.json"))
     ap.add_argument("--fig", default=str(ROOT / "docs/figures/tree_speed_accuracy.png"))
     ap.add_argument("--crossover", default=str(ROOT / "jaxspark/field/crossover.json"))
     ap.add_argument("--extra-size", type=float, default=None,
@@ -507,11 +489,11 @@ def main(argv=None):
             rec["partial"] = "the run was cut short (time budget); the rows it measured are kept"
         return finish(rec, args, None)
     t_start = time.time()
-    rec = {"machine": machine(), "quick": bool(args.quick), "partial": True}
+    rec = {"machine": machine(), "timing_statistic": B.STATISTIC, "quick": bool(args.quick), "partial": True}
 
     def save():  # after every part: a run cut short keeps what it measured
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(rec, indent=1))
+        B.write_json(args.out, rec, with_machine=False, indent=1)
 
     old_direct = {}
     kept = []  # read before the first save() overwrites --out
@@ -618,7 +600,7 @@ def extra_curve(args) -> None:
     cur["equal_error_ratios"] = ratios
     cur["wall_s"] = time.time() - t0
     rec.setdefault("speed_accuracy_extra", {})[str(n)] = cur
-    Path(args.out).write_text(json.dumps(rec, indent=1))
+    B.write_json(args.out, rec, with_machine=False, indent=1)
     print(json.dumps(cur, indent=1))
 
 
@@ -652,7 +634,7 @@ def finish(rec: dict, args, t_start: float) -> None:
         rec["wall_s"] = time.time() - t_start
         rec["machine"]["loadavg_end"] = list(os.getloadavg())
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(rec, indent=1))
+    B.write_json(args.out, rec, with_machine=False, indent=1)
     figure(curve_sets, rec["timings"], Path(args.fig))
     cx = {"crossover_n": cross, "how": how, "theta": 0.5, "softening": "cubic spline kernel, scalar h",
           "machine": rec["machine"], "source": "scripts/bench_tree.py"}

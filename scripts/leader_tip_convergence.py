@@ -23,11 +23,8 @@ docs/figures/leader_tip_convergence.png. Timings on a shared machine are noisy.
 
 from __future__ import annotations
 
-import argparse
-import datetime
 import json
 import os
-import platform
 import sys
 import time
 
@@ -35,60 +32,13 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
 
-
-def machine() -> dict:
-    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-            "processor": platform.processor(), "python": platform.python_version(),
-            "jax": jax.__version__, "backend": jax.default_backend(),
-            "devices": [str(d) for d in jax.devices()],
-            "date": datetime.datetime.now().isoformat(timespec="seconds")}
-
-
-def run_quantities(scene, res, centre_radius: float, params) -> dict:
-    """The summary quantities of ``jaxspark summary`` for a simulate() Result: the field at the
-    particles exactly as the step evaluates it (jaxspark.step.environment, with params'
-    refitted tip charge), per-particle power, the centre power density and the charge-density
-    extremes of jaxspark.diagnostics, the window-mean total power of the observables."""
-    from jaxspark import diagnostics as dg
-    from jaxspark import units
-    from jaxspark.step import environment, make_step, particle_charges
-
-    st = res.state
-    obs = {k: np.asarray(v) for k, v in res.observables.items()}
-    from jaxspark.scenes.leader_tip import steady_state_settings
-
-    settings = steady_state_settings(scene)
-    t = obs["time"]
-    win = t >= t[-1] - settings.window
-    p_total = float(np.mean(obs["power"][win]))
-    env = environment(scene, st, params, make_step(scene).neighbors(st))
-    q = particle_charges(scene, st)
-    pk = dg.particle_power(q, st.velocities, env.E)
-    alive = np.asarray(st.alive)
-    center = scene.external.position
-    dens = float(dg.centre_power_density(st.positions, jnp.where(st.alive, pk, 0.0), st.h,
-                                         center=center, radius=centre_radius, mask=st.alive))
-    q_max, q_min = (float(v) for v in dg.charge_density_extremes(
-        st.positions, q, st.h, np.asarray(st.species), center=center, mask=st.alive))
-    speed = np.sqrt(np.sum(np.asarray(st.velocities) ** 2, axis=1))
-    return {
-        "total_power_W": p_total, "total_power_erg_s": p_total / units.ERG,
-        "particle_power_W": float(np.sum(np.where(alive, np.asarray(pk), 0.0))),
-        "collisional_loss_W": float(np.mean(obs["collisional_loss"][win])),
-        "centre_power_density_W_cm3": dens * units.CM**3,
-        "centre_power_density_erg_s_cm3": dens * units.CM**3 / units.ERG,
-        "max_speed_cm_s": float(speed[alive].max() / units.CM) if alive.any() else 0.0,
-        "max_charge_density_C_m3": q_max, "min_charge_density_C_m3": q_min,
-        "steps_per_particle": int(res.n_steps), "final_time_s": float(st.time),
-        "stop_reason": str(res.stop_reason),
-        "steady_state": bool(str(res.stop_reason).startswith("steady_state")),
-        "ion_temperature_max_K": float(np.max(np.where(alive, np.asarray(st.temperature), 0.0))),
-    }
+ROOT = B.ROOT
+run_quantities = B.leader_tip_quantities
 
 
 def share_neighbor_list(scene, states):
@@ -166,19 +116,10 @@ PAPER = {"total_power_erg_s": 2.7e12, "centre_power_density_erg_s_cm3": 7.9e12,
 
 
 def _write(path: str, out: dict) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(out, fh, indent=1)
-    os.replace(tmp, path)
+    B.write_json(path, out, with_machine=False, indent=1)
 
 
-def _load(path: str) -> dict:
-    try:
-        with open(path) as fh:
-            return json.load(fh)
-    except (OSError, ValueError):
-        return {}
+_load = B.load_json
 
 
 def timings(args) -> dict:
@@ -229,7 +170,7 @@ def timings(args) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = B.parser(__doc__, B.bench_path("leader_tip.json"))
     ap.add_argument("--n", type=int, nargs="+", default=[46, 200, 1000, 5000])
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--max-seeds", type=str, nargs="*", default=[],
@@ -253,19 +194,21 @@ def main(argv=None) -> int:
                     help="keep the --json file's results for the n not run now (a study in parts)")
     ap.add_argument("--replot", action="store_true",
                     help="only redraw the figure from the existing --json file")
-    ap.add_argument("--json", default=os.path.join(ROOT, "docs", "benchmarks", "leader_tip.json"))
+    ap.add_argument("--json", dest="out", help="alias of --out")
     ap.add_argument("--fig", default=os.path.join(ROOT, "docs", "figures", "leader_tip_convergence.png"))
     args = ap.parse_args(argv)
+    if args.quick:
+        args.n, args.seeds = [46], 2
     if args.replot:
-        figure(_load(args.json)["results"], args.fig)
+        figure(_load(args.out)["results"], args.fig)
         print(f"wrote {args.fig}")
         return 0
     if args.timings:
-        old = _load(args.json)
-        old["timings"] = {"machine": machine(), **timings(args),
+        old = _load(args.out)
+        old["timings"] = {"machine": B.machine(), **timings(args),
                           "note": "shared 2-core machine, other jobs running: noisy"}
-        _write(args.json, old)
-        print(f"wrote timings to {args.json}")
+        _write(args.out, old)
+        print(f"wrote timings to {args.out}")
         return 0
     caps = {int(k): int(v) for k, v in (c.split("=") for c in args.max_seeds)}
 
@@ -278,11 +221,11 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     results: dict = {}
     zone0 = avalanche_zone(scenes.get("leader-tip").initial.physics)
-    old = _load(args.json)
+    old = _load(args.out)
     out = {
         "description": ("leader-tip convergence with n (mean and sample std over seeds); each run "
                         "stops at the paper's steady state (criteria (a) and (b)) or t_end"),
-        "machine": machine(),
+        "machine": B.machine(),
         "config": {"n": args.n, "seeds": args.seeds, "max_seeds": caps, "t_end": args.t_end,
                    "budget_s": args.budget_s, "centre_radius_m": args.centre_radius,
                    "centre": "ball of radius centre_radius_m about the tip",
@@ -359,9 +302,9 @@ def main(argv=None) -> int:
         results[str(n)] = {"runs_completed": ran, "seeds_attempted": len(rows), "rows": rows,
                            "stats": {k: stats([r.get(k) for r in rows]) for k in sorted(keys)}}
         out["total_wall_s"] = time.perf_counter() - t_start
-        _write(args.json, out)  # after each n: a cut-short study keeps what ran
+        _write(args.out, out)  # after each n: a cut-short study keeps what ran
     figure(results, args.fig)
-    print(f"wrote {args.json} and {args.fig}")
+    print(f"wrote {args.out} and {args.fig}")
     return 0
 
 

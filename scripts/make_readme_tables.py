@@ -23,14 +23,15 @@ the tests named in each row. Table names and the files/keys each reads: see ``TA
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import math
 import os
-import platform
 import re
 import sys
 from typing import Any, Callable, Optional
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BENCH = os.path.join(ROOT, "docs", "benchmarks")
@@ -114,6 +115,9 @@ def machine_note(d: Optional[dict], name: str) -> str:
     load = m.get("load_average") or m.get("load_average_start") or m.get("loadavg")
     if isinstance(load, list) and load:
         bits.append(f"load {num(float(load[0]), 2)}")
+    stat = get(d, "timing_statistic")  # files written through scripts/_bench.py
+    if stat:
+        bits.append(f"times: {stat} of >= {B.MIN_REPEAT} calls after compilation")
     return f"_Source: `docs/benchmarks/{name}` ({', '.join(bits)})._"
 
 
@@ -594,11 +598,7 @@ def measure_validation() -> dict:
 
     return {"description": "quick analytic checks (scripts/make_readme_tables.py --measure-validation); "
                            "the full assertions are the tests named in each row",
-            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-                        "python": platform.python_version(), "jax": jax.__version__,
-                        "backend": jax.default_backend(),
-                        "date": datetime.datetime.now().isoformat(timespec="seconds")},
-            "checks": checks}
+            "machine": B.machine(), "checks": checks}
 
 
 # =============================================================================================
@@ -612,9 +612,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.measure_validation:
         doc = measure_validation()
-        os.makedirs(args.bench, exist_ok=True)
-        with open(os.path.join(args.bench, "validation.json"), "w") as fh:
-            json.dump(doc, fh, indent=1)
+        B.write_json(os.path.join(args.bench, "validation.json"), doc, with_machine=False, indent=1)
         bad = [c["check"] for c in doc["checks"] if not c["passed"]]
         print(f"validation.json: {len(doc['checks'])} checks, {len(bad)} outside tolerance {bad}")
     with open(args.readme) as fh:

@@ -28,16 +28,14 @@ option (docs/figures/step_cost_per_physics.png), and ``stability``: the stabilit
 (docs/figures/stability_map.png) from the probe functions below, which tests/test_stability.py
 asserts on both sides of each limit.
 
-Timings: each jitted setting runs once to compile (compile time stored apart), then the best of
-``--repeat`` runs. The machine is shared (2 cores, several jobs): timings are noisy.
+Timings: each jitted setting runs once to compile (compile time stored apart), then the median
+of ``--repeat`` (>= 3) runs (scripts/_bench.py). The machine is shared (2 cores, several jobs): timings are noisy.
 
     python scripts/speed_accuracy.py [--quick] [--sections field,transport,...] [--out-dir DIR]
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
 import sys
@@ -50,18 +48,14 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "scripts"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _bench as B  # noqa: E402
+
+ROOT = B.ROOT
 
 SECTIONS = ("field", "transport", "chemistry", "leader", "precision", "cost", "stability")
 CHARTS = ("field", "transport", "chemistry", "leader", "precision")
 ERROR_FLOOR = 1e-16  # errors of the reference itself (0) are drawn at this floor
-
-
-def machine() -> dict:
-    from bench_grad import machine as _machine
-
-    return _machine()
 
 
 # =============================================================================================
@@ -81,14 +75,6 @@ def pareto_front(times, errors) -> list:
         if not dom.any():
             front.append(int(i))
     return sorted(front, key=lambda i: (t[i], e[i]))
-
-
-def best_time(fn, *args, repeat: int = 2):
-    """(result, best wall time of ``repeat`` calls after the first, first-call time minus it)."""
-    from bench_grad import timed
-
-    first, best, out = timed(fn, *args, repeat=repeat)
-    return out, best, max(first - best, 0.0)
 
 
 def _point(label, wall_s, error, **extra) -> dict:
@@ -147,7 +133,7 @@ def _field_points(n: int, thetas, repeat: int, with_f32: bool, tree_f32: bool = 
     direct = jax.jit(lambda a, b: electric_field(a, b))
     big = n > 20_000
     rep = 1 if big else repeat
-    Ed, t, c = best_time(direct, jnp.asarray(x), jnp.asarray(q), repeat=rep)
+    Ed, t, c = B.timed(direct, jnp.asarray(x), jnp.asarray(q), repeat=rep).unpack()
     if big:  # errors at sampled targets against an exact sum (the full reference would be Ed itself)
         idx, Eref = _sampled_coulomb_reference(x, q)
         errs = lambda E: _field_errors(np.asarray(E)[idx], Eref)  # noqa: E731
@@ -160,29 +146,29 @@ def _field_points(n: int, thetas, repeat: int, with_f32: bool, tree_f32: bool = 
     pts.append(_point("direct f64", t, p99, method="direct", dtype="float64", compile_s=c,
                       median_error=med))
     if with_f32:
-        E32, t, c = best_time(direct, jnp.asarray(x, jnp.float32), jnp.asarray(q, jnp.float32), repeat=rep)
+        E32, t, c = B.timed(direct, jnp.asarray(x, jnp.float32), jnp.asarray(q, jnp.float32), repeat=rep).unpack()
         p99, med = errs(E32)
         f32.append(_point("field direct f32", t, p99, method="direct", dtype="float32", compile_s=c,
                           median_error=med))
         f32.append(dict(pts[0], label="field direct f64"))
     for th in thetas:
         # eager call: the tree sizes its interaction lists on the first call (compiles once)
-        E, t, c = best_time(lambda a, b: T.tree_electric_field(a, b, theta=th), x, q, repeat=repeat)
+        E, t, c = B.timed(lambda a, b: T.tree_electric_field(a, b, theta=th), x, q, repeat=repeat).unpack()
         p99, med = errs(E)
         pts.append(_point(f"tree theta={th}", t, p99, method="tree", theta=th, dtype="float64",
                           compile_s=c, median_error=med))
         if th == 0.5 and tree_f32:
             f32.append(dict(pts[-1], label="field tree theta=0.5 f64"))
-            E, t, c = best_time(lambda a, b: T.tree_electric_field(a, b, theta=th),
-                                x.astype(np.float32), q.astype(np.float32), repeat=repeat)
+            E, t, c = B.timed(lambda a, b: T.tree_electric_field(a, b, theta=th),
+                                x.astype(np.float32), q.astype(np.float32), repeat=repeat).unpack()
             p99, med = errs(E)
             f32.append(_point("field tree theta=0.5 f32", t, p99, method="tree", theta=th,
                               dtype="float32", compile_s=c, median_error=med))
         for quad in (False, True):
             G = 1.0 / (4.0 * math.pi * EPS0)
-            acc, t, _ = best_time(lambda: pytreegrav.Accel(x, q, theta=th, G=G, quadrupole=quad,
+            acc, t, _ = B.timed(lambda: pytreegrav.Accel(x, q, theta=th, G=G, quadrupole=quad,
                                                                  method="tree"),
-                                  repeat=repeat)
+                                  repeat=repeat).unpack()
             # gravity attracts like charges, Coulomb repels: E = -a
             p99, med = errs(-np.asarray(acc))
             pts.append(_point(f"pytreegrav theta={th}{' quad' if quad else ''}", t, p99,
@@ -230,7 +216,7 @@ def section_transport(quick: bool, repeat: int) -> tuple[dict, list]:
     for n in sizes:
         for cfl in cfls:
             sc = scenes.get("gaussian-drift", n_per_axis=n, cfl=cfl)
-            res, t, c = best_time(lambda: jaxspark.simulate(sc), repeat=repeat)
+            res, t, c = B.timed(lambda: jaxspark.simulate(sc), repeat=repeat).unpack()
             err = _gaussian_error(sc, res)
             lim = np.asarray(res.observables["limiter_counts"]).sum(axis=0)
             pts.append(_point(f"n={n * n} cfl={cfl}", t, err["error"], particles=n * n, cfl=cfl,
@@ -244,7 +230,7 @@ def section_transport(quick: bool, repeat: int) -> tuple[dict, list]:
         st = sc.initial_state()
         st32 = jax.tree_util.tree_map(
             lambda a: a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a, st)
-        res, t, c = best_time(lambda: jaxspark.simulate(sc, state=st32), repeat=repeat)
+        res, t, c = B.timed(lambda: jaxspark.simulate(sc, state=st32), repeat=repeat).unpack()
         if res.state.positions.dtype != jnp.float32:
             raise TypeError(f"state came back as {res.state.positions.dtype}")
         err = _gaussian_error(sc, res)
@@ -263,12 +249,13 @@ def section_transport(quick: bool, repeat: int) -> tuple[dict, list]:
 # 3. chemistry
 # =============================================================================================
 def section_chemistry(quick: bool, repeat: int) -> tuple[dict, list]:
-    import bench_chemistry as bc
+    from jaxspark.chemistry import get_mechanism, integrate
 
+    MECH = get_mechanism(B.CHEM_MECHANISM)
     P = 20 if quick else 1000
     dt = 1e-11
-    n0, E = bc.conditions(P, seed=1)
-    ref = bc.radau_block(n0, E, dt)
+    n0, E = B.chem_conditions(P, seed=1)
+    ref = B.chem_radau_block(n0, E, dt)
     if quick:
         settings = [("rosenbrock", {"substeps": 8}), ("exponential", {"substeps": 2}),
                     ("euler", {"substeps": 100})]
@@ -281,9 +268,9 @@ def section_chemistry(quick: bool, repeat: int) -> tuple[dict, list]:
     pts, f32 = [], []
 
     def run(method, kw, dtype):
-        f = jax.jit(lambda nn, ee: bc.integrate(bc.MECH, nn, ee, bc.N_GAS, bc.T_GAS, dt,
+        f = jax.jit(lambda nn, ee: integrate(MECH, nn, ee, B.CHEM_N_GAS, B.CHEM_T_GAS, dt,
                                                 method=method, **kw))
-        y, t, c = best_time(f, jnp.asarray(n0, dtype), jnp.asarray(E, dtype), repeat=repeat)
+        y, t, c = B.timed(f, jnp.asarray(n0, dtype), jnp.asarray(E, dtype), repeat=repeat).unpack()
         y = np.asarray(y, float)
         bad = ~np.all(np.isfinite(y), axis=1)
         err = np.max(np.abs(y - ref) / np.abs(ref), axis=1)
@@ -327,7 +314,6 @@ def section_leader(quick: bool, repeat: int) -> dict:
     import jaxspark.scenes as scenes
     from jaxspark.run import simulate
     from jaxspark.scenes.leader_tip import state_and_params
-    from leader_tip_convergence import run_quantities
 
     ns = (46,) if quick else (46, 200)
     dts = (2e-9, 1e-9) if quick else (2e-9, 1e-9, 2.5e-10)
@@ -345,7 +331,7 @@ def section_leader(quick: bool, repeat: int) -> dict:
                 res = simulate(sc, params, state=state, t_end=t_end)
                 jax.block_until_ready(res.state.positions)
                 walls.append(time.perf_counter() - t0)
-                out = run_quantities(sc, res, 0.01, params)
+                out = B.leader_tip_quantities(sc, res, 0.01, params)
                 for k in quantities:
                     vals[k].append(out[k])
                 steps.append(out["steps_per_particle"])
@@ -627,11 +613,12 @@ def float32_stiff_chemistry(dtype, rtol: float, P: int = 8, max_steps: int = 409
     over dt at rtol (atol = rtol 1e-4, internal units): the fraction of particles that fail
     (hit max_steps or non-finite), the max relative error against scipy Radau (rtol 1e-10) and
     that error over rtol (a solver that meets its tolerance stays within ~10 rtol)."""
-    import bench_chemistry as bc
+    from jaxspark.chemistry import get_mechanism, integrate
 
-    n0, E = bc.conditions(P, seed=2)
-    ref = bc.radau_block(n0, E, dt)
-    y, stats = bc.integrate(bc.MECH, jnp.asarray(n0, dtype), jnp.asarray(E, dtype), bc.N_GAS, bc.T_GAS,
+    MECH = get_mechanism(B.CHEM_MECHANISM)
+    n0, E = B.chem_conditions(P, seed=2)
+    ref = B.chem_radau_block(n0, E, dt)
+    y, stats = integrate(MECH, jnp.asarray(n0, dtype), jnp.asarray(E, dtype), B.CHEM_N_GAS, B.CHEM_T_GAS,
                             dt, method="kvaerno5", rtol=rtol, atol=rtol * 1e-4, throw=False,
                             max_steps=max_steps, return_stats=True)
     y = np.asarray(y, float)
@@ -823,10 +810,7 @@ def stability_figure(s: dict, path: str) -> str:
 
 # =============================================================================================
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="tiny sizes (the tests run this)")
-    ap.add_argument("--sections", default=",".join(SECTIONS))
-    ap.add_argument("--repeat", type=int, default=2)
+    ap = B.parser(__doc__, B.bench_path("speed_accuracy.json"), sections=",".join(SECTIONS))
     ap.add_argument("--replot", action="store_true", help="only redraw the figures from the json")
     ap.add_argument("--merge", action="store_true",
                     help="update the sections run into an existing json instead of starting anew")
@@ -838,18 +822,17 @@ def main(argv=None) -> int:
     if bad:
         raise SystemExit(f"--sections: unknown {bad}; expected some of {SECTIONS}")
     jdir = os.path.join(args.out_dir, "docs", "benchmarks")
-    path = os.path.join(jdir, "speed_accuracy.json")
+    path = os.path.join(jdir, "speed_accuracy.json") if args.out_dir != ROOT else args.out
     if args.replot:
-        with open(path) as fh:
-            written = figures(json.load(fh), os.path.join(args.out_dir, "docs", "figures"))
+        written = figures(B.load_json(path), os.path.join(args.out_dir, "docs", "figures"))
         print(f"wrote {len(written)} figures", flush=True)
         return 0
     out = {"description": __doc__.splitlines()[0], "charts": {}, "section_wall_s": {},
            "float32_points": {}}
     if args.merge and os.path.exists(path):
-        with open(path) as fh:
-            out = json.load(fh)
-    out.update(machine=machine(), quick=args.quick)
+        out = B.load_json(path)
+    out.update(machine=B.machine(), timing_statistic=B.STATISTIC, repeats=max(args.repeat, B.MIN_REPEAT),
+               quick=args.quick)
     out["sections"] = sorted(set(out.get("sections", [])) | set(sections), key=SECTIONS.index)
     for s in sections:
         t0 = time.perf_counter()
@@ -880,9 +863,7 @@ def main(argv=None) -> int:
                          for k, v in probs.items()},
             "failed": [p for p in f32 if "failed" in p]}
     out["total_wall_s"] = sum(out["section_wall_s"].values())
-    os.makedirs(jdir, exist_ok=True)
-    with open(path, "w") as fh:
-        json.dump(out, fh, indent=1, default=float)
+    B.write_json(path, out, indent=1)
     written = figures(out, os.path.join(args.out_dir, "docs", "figures"))
     print(f"wrote {path} and {len(written)} figures", flush=True)
     return 0
