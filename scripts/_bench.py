@@ -110,13 +110,17 @@ def timed(fn: Callable, *args, repeat: int = MIN_REPEAT, budget_s: float | None 
 
 
 def compile_time(jitted: Callable, *args, **kwargs) -> dict:
-    """Seconds to ``jitted.lower(*args, **kwargs)`` (trace + lowering) and ``.compile()`` it."""
-    t0 = time.perf_counter()
+    """Seconds to ``jitted.lower(*args, **kwargs)`` (trace + lowering) and ``.compile()`` it:
+    wall clock (``*_s``) and this process's CPU time (``*_cpu_s``, robust to other jobs on a
+    shared machine; XLA:CPU compiles one module on one thread)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     lowered = jitted.lower(*args, **kwargs)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     compiled = lowered.compile()
-    t2 = time.perf_counter()
-    return {"lower_s": t1 - t0, "compile_s": t2 - t1, "total_s": t2 - t0, "compiled": compiled}
+    t2, c2 = time.perf_counter(), time.process_time()
+    return {"lower_s": t1 - t0, "compile_s": t2 - t1, "total_s": t2 - t0,
+            "lower_cpu_s": c1 - c0, "compile_cpu_s": c2 - c1, "total_cpu_s": c2 - c0,
+            "compiled": compiled}
 
 
 def parser(doc: str | None, out: str, repeat: int = MIN_REPEAT, sections: str | None = None,
