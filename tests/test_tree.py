@@ -238,25 +238,41 @@ def cube3d():
     return x, rng
 
 
-def test_theta_to_zero_reproduces_direct_3d(cube3d):
+CUBE_SETTINGS = [dict(theta=t) for t in (1e-9, 0.3, 0.5, 0.7, 0.8, 1.0)] + [dict(theta=0.8, theta_decay=0.3)]
+
+
+@pytest.fixture(scope="module")
+def cap3d(cube3d):
+    """One capacity holding the lists of every bare-Coulomb (order 4) 3-D test below: the cube at
+    each theta it is evaluated at, and the theta = 0.5 clouds, so that one compiled tree serves
+    them all (spare slots change nothing: test_spare_capacity_changes_nothing)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(spatial_tree, "DEFAULT_LEAF_SIZE", {3: 8, 2: 8})
+        clouds = [(cube3d[0], CUBE_SETTINGS)] + [(_cloud("3d", d, seed=11)[0], [dict(theta=0.5)])
+                                                  for d in ("uniform", "plummer")]
+        caps = [T.plan_capacity(x, **kw) for x, settings in clouds for kw in settings]
+    return _max_capacity(caps)
+
+
+def test_theta_to_zero_reproduces_direct_3d(cube3d, cap3d):
     """theta -> 0: no pair is ever separated, every leaf pair is summed exactly: 1e-10."""
     x, rng = cube3d
     q = _charges(rng, N, "neutral")
-    E = T.tree_electric_field(x, q, theta=1e-9)
+    E = T.tree_electric_field(x, q, theta=1e-9, capacity=cap3d)
     assert np.max(_rel_err(E, electric_field(x, q))) < 1e-10
 
 
 @pytest.mark.parametrize("dist", ["uniform", "plummer"])
 @pytest.mark.parametrize("charges", ["ions", "mixed"])
-def test_theta_half_accuracy_3d(dist, charges):
+def test_theta_half_accuracy_3d(dist, charges, cap3d):
     """theta = 0.5 (default order 4): median <= 1e-3 and 99th percentile <= 1e-2."""
     x, rng = _cloud("3d", dist, seed=11)
     q = _charges(rng, N, charges)
-    e = _rel_err(T.tree_electric_field(x, q, theta=0.5), electric_field(x, q))
+    e = _rel_err(T.tree_electric_field(x, q, theta=0.5, capacity=cap3d), electric_field(x, q))
     assert np.median(e) <= 1e-3 and np.percentile(e, 99) <= 1e-2, (np.median(e), np.percentile(e, 99))
 
 
-def test_theta_half_neutral_3d(cube3d):
+def test_theta_half_neutral_3d(cube3d, cap3d):
     """White-noise neutral charges (the hardest case): median <= 1.2e-3, 99th percentile <= 2e-2
     at theta = 0.5; order 5 brings the 99th percentile under 1e-2 (slow test). Measured over 9
     charge draws on the Hilbert-curve tree: median 0.89-1.01e-3, p99 0.80-1.5e-2 (its leaves are
@@ -264,17 +280,17 @@ def test_theta_half_neutral_3d(cube3d):
     just under 1e-3 to either side of it, while the tree got 2-2.5x cheaper)."""
     x, _ = cube3d
     q = _charges(np.random.default_rng(100), N, "neutral")  # its own draw: independent of test order
-    e = _rel_err(T.tree_electric_field(x, q, theta=0.5), electric_field(x, q))
+    e = _rel_err(T.tree_electric_field(x, q, theta=0.5, capacity=cap3d), electric_field(x, q))
     assert np.median(e) <= 1.2e-3 and np.percentile(e, 99) <= 2e-2, (np.median(e), np.percentile(e, 99))
 
 
-def test_error_falls_with_theta_3d(cube3d):
+def test_error_falls_with_theta_3d(cube3d, cap3d):
     """The median error decreases monotonically over theta = 1.0, 0.7, 0.5, 0.3."""
     x, rng = cube3d
     q = _charges(rng, N, "mixed")
     Ed = electric_field(x, q)
     thetas = (1.0, 0.7, 0.5, 0.3)
-    cap = _shared_capacity(x, [dict(theta=t) for t in thetas])  # one compiled program for all
+    cap = cap3d  # one compiled program for all
     med = [np.median(_rel_err(T.tree_electric_field(x, q, theta=t, capacity=cap), Ed)) for t in thetas]
     assert all(a > b for a, b in zip(med, med[1:])), med
 
@@ -283,7 +299,11 @@ def _shared_capacity(x, settings):
     """A capacity holding the lists of every setting (the per-level maximum of their plans), so
     that one compiled tree serves them all (theta is a traced argument; spare slots change
     nothing, test_spare_capacity_changes_nothing)."""
-    caps = [T.plan_capacity(x, **kw) for kw in settings]
+    return _max_capacity([T.plan_capacity(x, **kw) for kw in settings])
+
+
+def _max_capacity(caps):
+    """The per-level maximum of capacities of one layout."""
     return T.TreeCapacity(tuple(max(c.far[l] for c in caps) for l in range(len(caps[0].far))),
                           tuple(max(c.near[l] for c in caps) for l in range(len(caps[0].near))))
 
@@ -334,7 +354,7 @@ def test_spare_capacity_changes_nothing():
     q = _charges(rng, N, "mixed")
     kw = dict(geometry="axisym", theta=0.5)
     planned = T.plan_capacity(x, **kw)
-    kw["order"] = 2
+    kw["order"] = 1
     lay = tree_layout(N, 2)
     spare = T.TreeCapacity(tuple(min(4**l, 3 * f) for l, f in enumerate(planned.far)),
                            tuple(min(4**l, 3 * f) for l, f in enumerate(planned.near)))
@@ -350,13 +370,13 @@ def test_level_thetas():
     np.testing.assert_array_equal(T.level_thetas(0.5, 0.0, 4), np.full(5, 0.5))
 
 
-def test_theta_decay_lowers_the_error_at_a_fixed_leaf_angle(cube3d):
+def test_theta_decay_lowers_the_error_at_a_fixed_leaf_angle(cube3d, cap3d):
     """Nodes holding more particles opened at smaller angles (theta_decay > 0): at the same leaf
     angle more pairs are split above the leaves, so the error falls and the far lists grow."""
     x, rng = cube3d
     q = _charges(rng, N, "mixed")
     Ed = electric_field(x, q)
-    cap = _shared_capacity(x, [dict(theta=0.8), dict(theta=0.8, theta_decay=0.3)])
+    cap = cap3d
     E0, i0 = T.tree_electric_field(x, q, theta=0.8, return_info=True, capacity=cap)
     E1, i1 = T.tree_electric_field(x, q, theta=0.8, theta_decay=0.3, return_info=True, capacity=cap)
     e0, e1 = np.median(_rel_err(E0, Ed)), np.median(_rel_err(E1, Ed))
@@ -446,24 +466,32 @@ def rings():
     return _cloud("axisym", "uniform", seed=20)
 
 
-def test_theta_to_zero_reproduces_direct_axisym(rings):
+@pytest.fixture(scope="module")
+def rings_cap(rings):
+    """One capacity for the order-3 ring tests at theta -> 0, 0.5 and 0.3 (one compiled tree)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(spatial_tree, "DEFAULT_LEAF_SIZE", {3: 8, 2: 8})
+        return _shared_capacity(rings[0], [dict(geometry="axisym", theta=t) for t in (1e-9, 0.5, 0.3)])
+
+
+def test_theta_to_zero_reproduces_direct_axisym(rings, rings_cap):
     """theta -> 0 in axisym: every leaf pair summed exactly with the elliptic-integral kernel
     (1e-10; order 3 as the next test: one compiled program, the far list is empty here)."""
     x, rng = rings
     q = _charges(rng, N, "neutral")
-    E = T.tree_electric_field(x, q, geometry="axisym", theta=1e-9, order=3)
+    E = T.tree_electric_field(x, q, geometry="axisym", theta=1e-9, order=3, capacity=rings_cap)
     assert np.max(_rel_err(E, electric_field(x, q, geometry="axisym"))) < 1e-10
 
 
-def test_theta_half_axisym_order3(rings):
+def test_theta_half_axisym_order3(rings, rings_cap):
     """Rings, theta = 0.5 at order 3 (cheap to compile): median <= 3e-3, p99 <= 3e-2 (measured
     ~1.4e-3 / 1.1e-2; theta = 0.3: 2.1e-4 / 1.6e-3); theta = 0.3 is at least 4x better. The
     default order 4 is held to the issue's 1e-3 / 1e-2 in the slow acceptance tests below."""
     x, rng = rings
     q = _charges(rng, N, "mixed")
     Ed = electric_field(x, q, geometry="axisym")
-    e5 = _rel_err(T.tree_electric_field(x, q, geometry="axisym", theta=0.5, order=3), Ed)
-    e3 = _rel_err(T.tree_electric_field(x, q, geometry="axisym", theta=0.3, order=3), Ed)
+    e5 = _rel_err(T.tree_electric_field(x, q, geometry="axisym", theta=0.5, order=3, capacity=rings_cap), Ed)
+    e3 = _rel_err(T.tree_electric_field(x, q, geometry="axisym", theta=0.3, order=3, capacity=rings_cap), Ed)
     assert np.median(e5) <= 3e-3 and np.percentile(e5, 99) <= 3e-2, (np.median(e5), np.percentile(e5, 99))
     assert np.median(e3) <= 0.25 * np.median(e5), (np.median(e3), np.median(e5))
 
