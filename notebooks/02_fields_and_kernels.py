@@ -154,7 +154,7 @@ hk = 2e-4
 E_direct = electric_field(pos, q, kernel="cubic", h=hk, method="direct")
 norm = np.linalg.norm(np.asarray(E_direct), axis=1)
 rows = []
-for theta in ((0.3, 0.7) if SMALL else (0.2, 0.3, 0.5, 0.7, 0.9)):
+for theta in ((0.5,) if SMALL else (0.2, 0.3, 0.5, 0.7, 0.9)):  # small: one compiled tree
     E_tree = electric_field(pos, q, kernel="cubic", h=hk, method="tree", theta=theta)
     err = np.linalg.norm(np.asarray(E_tree - E_direct), axis=1) / np.maximum(norm, 1e-300)
     rows.append((theta, np.median(err), np.percentile(err, 99), err.max()))
