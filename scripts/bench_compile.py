@@ -10,8 +10,9 @@ N = 3000 with either field, one **fresh Python process** per case measures
   chunk of steps that ``simulate`` compiles;
 - ``step_run``: the compiled step's run time (median of ``--repeat`` calls, scripts/_bench.py).
 
-Goal: every step compiles in <= 30 s on the 2-core machine (``target_s``). The machine is shared:
-times are noisy (the load average is recorded per case).
+Goal: every step compiles in <= 30 s on the 2-core machine (``target_s``, checked on the
+process CPU time ``total_cpu_s``, which is the wall time of an idle machine: XLA:CPU compiles a
+module on one thread). Wall times on a shared machine include waiting (load average recorded).
 
     python scripts/bench_compile.py [--quick] [--cases leader-tip/tree,...] [--merge]
 """
@@ -112,7 +113,9 @@ def main(argv=None) -> int:
             row = {"label": label, "failed": proc.stderr[-800:], "process_wall_s": wall}
         else:
             row = {"label": label, **json.loads(lines[-1][len("RESULT "):]), "process_wall_s": wall}
-            row["within_target"] = row["step"]["total_s"] <= TARGET_S
+            # CPU seconds: what the compile costs on an idle machine (XLA:CPU compiles one
+            # module on one thread); wall seconds on a shared machine include waiting
+            row["within_target"] = row["step"]["total_cpu_s"] <= TARGET_S
         rows[label] = row
         print(json.dumps({k: row.get(k) for k in ("label", "n", "step", "chunk", "step_run", "failed")}),
               flush=True)
