@@ -5,8 +5,43 @@ Everything is SI. See README.md for the model, the architecture map and the CLI.
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+from ._version import __version__
+from . import units
+from .scene import ExternalField, Gas, ParticleSpecies, Safety, Scene, Solver, Transport
+from .state import State, make_state
+from .step import make_step
+from .run import Result, rollout, simulate
 
-from . import units  # noqa: F401
-from .state import State, make_state  # noqa: F401
-from .run import Result, simulate  # noqa: F401,E402
+__all__ = [
+    "__version__",
+    # subpackages and modules (scenes, field, chemistry, ensemble, calibrate: imported on first use)
+    "scenes", "field", "chemistry", "units", "ensemble", "calibrate",
+    # what a run compiles
+    "Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField", "Solver", "Safety",
+    # the particle state and the step
+    "State", "make_state", "make_step",
+    # drivers
+    "simulate", "rollout", "Result",
+]
+
+
+def __getattr__(name: str):
+    """``jaxspark.scenes``, ``.field``, ``.chemistry``, ``.ensemble``, ``.calibrate``: imported
+    on first access, so ``import jaxspark`` stays light."""
+    if name == "scenes":
+        import jaxspark.scenes
+    elif name == "field":
+        import jaxspark.field
+    elif name == "chemistry":
+        import jaxspark.chemistry
+    elif name == "ensemble":
+        import jaxspark.ensemble
+    elif name == "calibrate":
+        import jaxspark.calibrate
+    else:
+        raise AttributeError(f"module 'jaxspark' has no attribute {name!r}")
+    return globals()[name]
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -95,7 +95,7 @@ def _positive_float(what: str):
 
 
 def _version() -> str:
-    from . import __version__
+    from ._version import __version__
 
     return __version__
 

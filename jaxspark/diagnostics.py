@@ -50,6 +50,7 @@ __all__ = [
     "centre_power_density",
     "charge_density_extremes",
     "summary",
+    "field_vectors",
     "CENTRE_RADIUS",
 ]
 
@@ -196,8 +197,8 @@ def _charge_density_extremes(positions, charges, h, alive, kinds, center, geomet
     return (jnp.max(jnp.where(alive, rho, -jnp.inf)), jnp.min(jnp.where(alive, rho, jnp.inf)))
 
 
-def _field_vectors(d: dict):
-    """E (N, d) V/m at the particles of a ``jaxspark.plot.run_data`` frame: the stored field if
+def field_vectors(d: dict):
+    """E (N, d) V/m at the particles of a ``jaxspark.readback.run_data`` frame: the stored field if
     the file has one, else the particles' own field (jaxspark.field.electric_field with the
     run's softening and kernel) plus the external point charge (the step's field)."""
     import numpy as np
@@ -279,15 +280,15 @@ def summary(traj, *, frame: int = -1, centre_radius: float = CENTRE_RADIUS) -> d
 def _summary(traj, frame: int, centre_radius: float) -> dict:
     import numpy as np
 
-    from .plot import _resolved, run_data
+    from .readback import resolved_scene, run_data
     from .units import ERG, STATCOULOMB, CM
 
     d = run_data(traj, frame)
-    resolved = _resolved(traj.scene_toml)
+    resolved = resolved_scene(traj.scene_toml)
     geometry = d["geometry"]
     center = ((0.0, d["tip"]["z"]) if (d["tip"] is not None and geometry == "axisym")
               else tuple(np.zeros(d["positions"].shape[1])))
-    E = _field_vectors(d)
+    E = field_vectors(d)
     p_k = np.where(d["alive"], np.asarray(particle_power(d["charges"], d["velocities"], E)), 0.0)
     dens = float(centre_power_density(d["positions"], p_k, d["h"], center=center,
                                       radius=centre_radius, geometry=geometry, mask=d["alive"]))

@@ -246,7 +246,7 @@ class H5MDWriter:
             self._f = _file
             self._attach_existing()
             return
-        from . import __version__
+        from ._version import __version__
 
         self._f = h5py.File(self.path, "w")
         f = self._f
@@ -969,7 +969,7 @@ def save_checkpoint(path: str | os.PathLike, state: State, extra: Any = None, *,
     """
     import jax
 
-    from . import __version__
+    from ._version import __version__
 
     p = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(p))

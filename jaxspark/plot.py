@@ -18,12 +18,12 @@ Axes are in cm and the densities in cm^-3 (the paper's units); everything comput
 from __future__ import annotations
 
 import os
-import tomllib
 from typing import Any, Optional, Sequence
 
 import numpy as np
 
 from . import units
+from .readback import run_data
 
 __all__ = [
     "WINDOW_HALF_WIDTH",
@@ -193,66 +193,12 @@ def plot_observables(observables, *, keys: Optional[Sequence[str]] = None):
     return fig
 
 
-# --- reading a run -----------------------------------------------------------------------------
-def _resolved(scene_toml: str) -> dict:
-    if not scene_toml:
-        return {}
-    try:
-        return tomllib.loads(scene_toml).get("resolved", {}) or {}
-    except tomllib.TOMLDecodeError:
-        return {}
-
-
-def run_data(traj, frame: int = -1) -> dict[str, Any]:
-    """The arrays Fig. 3 / Fig. 4 need from a Trajectory frame (numpy, SI): positions,
-    velocities, charges, counts, species, temperature, h, alive, time, geometry, charge
-    numbers, and from the resolved scene the tip (charge, z, softening) and field settings."""
-    p = traj.particles
-    n = traj.n_particles
-    get = lambda el, default: (np.asarray(p[el][frame]) if el in p  # noqa: E731
-                               else np.full((n,), default))
-    species = get("species", 0).astype(int)
-    counts = get("counts", 0.0).astype(float)
-    resolved = _resolved(traj.scene_toml)
-    z_num = (np.asarray(traj.charge_numbers, dtype=float) if traj.charge_numbers is not None
-             else np.array([float(s.get("charge_number", 1))
-                            for s in resolved.get("species", [])] or [1.0]))
-    if "charge" in p:
-        charges = np.asarray(p["charge"][frame], dtype=float)
-    else:
-        charges = units.ELEMENTARY_CHARGE * z_num[species] * counts
-    ext = resolved.get("external", {}) if isinstance(resolved.get("external"), dict) else {}
-    solver = resolved.get("solver", {}) if isinstance(resolved.get("solver"), dict) else {}
-    tip = None
-    if ext.get("kind") == "point_charge":
-        pos = ext.get("position", [0.0, 0.0])
-        tip = {"charge": float(ext.get("charge", 0.0)), "z": float(pos[-1]),
-               "softening": float(ext.get("softening", 0.0))}
-    kernel = solver.get("field_kernel", "cubic")
-    kernel = None if kernel in ("none", None, "") else kernel
-    species_meta = resolved.get("species", [])
-    signed = [bool(s.get("signed_counts", False)) for s in species_meta] if species_meta else []
-    alive = get("alive", True).astype(bool)
-    return {
-        "positions": np.asarray(p["position"][frame], dtype=float),
-        "velocities": (np.asarray(p["velocity"][frame], dtype=float) if "velocity" in p
-                       else np.zeros_like(np.asarray(p["position"][frame], dtype=float))),
-        "charges": np.where(alive, charges, 0.0), "counts": counts, "species": species,
-        "temperature": get("temperature", 300.0).astype(float),
-        "h": get("h", 1e-3).astype(float), "alive": alive,
-        "time": float(traj.time[frame]) if traj.n_frames else 0.0,
-        "geometry": traj.geometry, "charge_numbers": z_num, "signed": signed, "tip": tip,
-        "softening": float(solver.get("softening", 0.0)), "kernel": kernel,
-        "field": np.asarray(p["field"][frame], dtype=float) if "field" in p else None,
-    }
-
-
 def _field_strength(d: dict) -> np.ndarray:
     """|E| at the particles: the stored field if the file has one, else the particles' field
     (jaxspark.field.electric_field with the run's softening/kernel) plus the tip's."""
-    from .diagnostics import _field_vectors
+    from .diagnostics import field_vectors
 
-    e = _field_vectors(d)
+    e = field_vectors(d)
     return np.sqrt(np.sum(e * e, axis=1))
 
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from . import diagnostics as dg
 from .scene import Scene
+from .observables import OBSERVABLE_UNITS
 from .state import State
 from .units import ELEMENTARY_CHARGE
 from .scan import GUARDED_FIELDS, chunk_shape, init_carry, scan_steps
@@ -52,15 +53,6 @@ class LedgerDriftWarning(UserWarning):
 
 
 __all__ = ["LedgerDriftWarning", "ledger_closure", "fault_message", "Result", "Chunk", "simulate", "iterate", "rollout", "init_carry", "OBSERVABLE_UNITS"]
-
-OBSERVABLE_UNITS = {
-    "time": "s", "step": "", "dt": "s", "limiter": "", "limiter_counts": "", "charge": "C", "counts": "",
-    "net_charge": "C", "power": "W", "joule_power": "W", "collisional_loss": "W",
-    "mean_velocity": "m/s", "n_alive": "", "kinetic": "J", "thermal": "J", "vibrational": "J",
-    "ledger_work": "J", "ledger_joule": "J", "ledger_loss": "J", "ledger_pressure_work": "J",
-    "ledger_count_energy": "J", "ledger_smoothing_energy": "J", "ledger_outflow_energy": "J",
-    "outflow_charge": "C", "chemistry_counts": "", "ledger_residual": "J", "ledger_scale": "J",
-}
 
 
 class Result(NamedTuple):

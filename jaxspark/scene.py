@@ -562,7 +562,7 @@ class Scene:
     @property
     def observable_units(self) -> dict:
         """Units of the observables jaxspark.run records."""
-        from .run import OBSERVABLE_UNITS
+        from .observables import OBSERVABLE_UNITS
 
         return {**OBSERVABLE_UNITS, **{ob.name: ob.unit for ob in self.observers}}
 

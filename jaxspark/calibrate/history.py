@@ -33,7 +33,7 @@ class HistoryWriter:
                  data: Sequence[Series] = ()):
         import h5py
 
-        from .. import __version__
+        from .._version import __version__
 
         self.path = os.fspath(path)
         d = os.path.dirname(os.path.abspath(self.path))

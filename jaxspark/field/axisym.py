@@ -35,6 +35,8 @@ __all__ = [
     "ring_potential",
     "ring_field",
     "agm_iterations",
+    "agm_kg",
+    "DG_SERIES",
 ]
 
 
@@ -45,7 +47,7 @@ def agm_iterations(dtype) -> int:
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(2,))
-def _agm_kg(m, kc, n_iter: int):
+def agm_kg(m, kc, n_iter: int):
     """K(m) and G(m) = (K(m) - E(m))/m by the AGM, given m and k' = sqrt(1 - m) separately.
 
     a_0 = 1, b_0 = k', a_{n+1} = (a_n + b_n)/2, b_{n+1} = sqrt(a_n b_n),
@@ -71,18 +73,18 @@ def _agm_kg(m, kc, n_iter: int):
 # c_n = binom(2n, n)/4^n (from the series of K and E); used below m = 0.25 where the closed form
 # of dG/dm cancels.
 _C2 = [(math.comb(2 * n, n) / 4.0**n) ** 2 for n in range(0, 40)]
-_DG_SERIES = [0.5 * math.pi * _C2[n] * (2 * n / (2 * n - 1)) * (n - 1) for n in range(2, 40)]  # m^(n-2)
+DG_SERIES = [0.5 * math.pi * _C2[n] * (2 * n / (2 * n - 1)) * (n - 1) for n in range(2, 40)]  # m^(n-2)
 _M_SERIES = 0.25
 
 
-@_agm_kg.defjvp
+@agm_kg.defjvp
 def _agm_kg_jvp(n_iter, primals, tangents):
     """Analytic derivatives instead of differentiating the AGM loop (cheaper to compile and run):
     dK/dm = (K - G)/(2 k'^2), dG/dm = (K - G (1 + k'^2))/(2 m k'^2) (series below m = 0.25).
     The tangent is taken from m (k' = sqrt(1 - m) must be consistent with m, as it is here)."""
     m, kc = primals
     dm, _ = tangents
-    k, g = _agm_kg(m, kc, n_iter)
+    k, g = agm_kg(m, kc, n_iter)
     kc2 = kc * kc
     dk = (k - g) / (2.0 * kc2)
     dg = _dg_dm(m, kc2, k, g)
@@ -91,14 +93,14 @@ def _agm_kg_jvp(n_iter, primals, tangents):
 
 def _dg_dm(m, kc2, k, g):
     """dG/dm = (K - G (1 + k'^2))/(2 m k'^2) from K, G and k'^2 = 1 - m; the Taylor series
-    (_DG_SERIES) below m = 0.25, where the closed form cancels."""
+    (DG_SERIES) below m = 0.25, where the closed form cancels."""
     big = m > _M_SERIES
     ms = jnp.where(big, m, 1.0)
     dg_closed = (k - g * (1.0 + kc2)) / (2.0 * ms * kc2)
     n_terms = 14 if jnp.dtype(jnp.result_type(m)).itemsize <= 4 else 28
     mm = jnp.where(big, 0.0, m)
     dg_series = jnp.zeros_like(mm)
-    for c in reversed(_DG_SERIES[:n_terms]):
+    for c in reversed(DG_SERIES[:n_terms]):
         dg_series = dg_series * mm + c
     return jnp.where(big, dg_closed, dg_series)
 
@@ -114,7 +116,7 @@ def ellipke(m, kc=None, n_iter: int | None = None):
         m = m.astype(jnp.result_type(float))
     kc = jnp.sqrt(jnp.maximum(1.0 - m, 0.0)) if kc is None else jnp.asarray(kc, m.dtype)
     n = agm_iterations(m.dtype) if n_iter is None else n_iter
-    k, g = _agm_kg(m, kc, n)
+    k, g = agm_kg(m, kc, n)
     return k, k - m * g
 
 
@@ -181,7 +183,7 @@ def ring_potential(r, z, a, z0, *, form: str = "coulomb", kernel=None, length=0.
     dz, rm, rp, u, v = _geometry(r, z, a, z0)
     valid, d2, s2, m, kc, _, _ = _lifted(r, a, u, v, form, kernel, length)
     n = agm_iterations(jnp.result_type(d2)) if n_iter is None else n_iter
-    k, _ = _agm_kg(m, kc, n)
+    k, _ = agm_kg(m, kc, n)
     return jnp.where(valid, (2.0 / math.pi) * k / jnp.sqrt(s2), 0.0)
 
 
@@ -210,7 +212,7 @@ def _ring_field_value(r, z, a, z0, form, kernel, length, n_iter):
     dz, rm, rp, u, v = _geometry(r, z, a, z0)
     valid, d2, s2, m, kc, eu, ev = _lifted(r, a, u, v, form, kernel, length)
     n = agm_iterations(jnp.result_type(d2)) if n_iter is None else n_iter
-    k, g = _agm_kg(m, kc, n)
+    k, g = agm_kg(m, kc, n)
     s = jnp.sqrt(s2)
     c = 2.0 / math.pi
     f_d = -(k - g) / (2.0 * d2 * s)  # dF/dD2

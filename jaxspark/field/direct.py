@@ -10,17 +10,15 @@ recomputed in the backward pass instead of stored for all N^2 pairs).
 
 from __future__ import annotations
 
-import math
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from .._checks import concrete as _concrete
-from ..geometry import check_geometry, spatial_dim
-from .pair import KERNEL_CHOICES, PairModel, coulomb_constant, pair_field, pair_length, pair_potential
+from .._checks import concrete
+from .pair import PairModel, coulomb_constant, pair_field, pair_length, pair_potential
 from .pair import resolve_pair_model
+from ._inputs import METHODS, check_common, check_targets, masked, softening_lengths
 
 __all__ = [
     "electric_field",
@@ -31,8 +29,6 @@ __all__ = [
     "default_block",
     "METHODS",
 ]
-
-METHODS = ("direct", "tree", "auto")
 
 
 def default_block(n_sources: int, n_targets: int, itemsize: int = 4) -> int:
@@ -149,99 +145,6 @@ def direct_sum(
     return out.T if kind == "field" else out[0]
 
 
-# ------------------------------------------------------------------------------------------------
-# validation (values only when concrete, so jit / vmap / grad with tracers still work)
-# ------------------------------------------------------------------------------------------------
-def _shape(x):
-    return tuple(jnp.shape(x))
-
-
-def _check_points(name: str, x, geometry: str):
-    d = spatial_dim(geometry)
-    shp = _shape(x)
-    if len(shp) != 2 or shp[1] != d:
-        coords = {"3d": "(x, y, z)", "2d": "(x, y)", "axisym": "(r, z)", "1d": "(x,)"}[geometry]
-        raise ValueError(f"{name}: expected shape (N, {d}) of {coords} for geometry {geometry!r}, got shape {shp}")
-    v = _concrete(x)
-    if v is not None:
-        if not np.all(np.isfinite(v)):
-            bad = int(np.argwhere(~np.isfinite(v))[0][0])
-            raise ValueError(f"{name}: expected finite coordinates, got {v[bad].tolist()} at row {bad}")
-        if geometry == "axisym" and np.any(v[:, 0] < 0):
-            bad = int(np.argmax(v[:, 0] < 0))
-            raise ValueError(f"{name}: axisym radius r must be >= 0, got r = {v[bad, 0]!r} at row {bad}")
-    return shp[0]
-
-
-def _check_common(positions, charges, geometry, softening, kernel, h, mask, method, theta):
-    check_geometry(geometry)
-    n = _check_points("positions", positions, geometry)
-    if _shape(charges) != (n,):
-        raise ValueError(f"charges: expected shape ({n},) (one per position), got shape {_shape(charges)}")
-    cv = _concrete(charges)
-    if cv is not None and not np.all(np.isfinite(cv)):
-        raise ValueError(f"charges: expected finite values, got {cv[~np.isfinite(cv)][:3].tolist()}")
-    if method not in METHODS:
-        raise ValueError(f"method: unknown value {method!r}; expected one of {list(METHODS)}")
-    if _shape(softening) != ():
-        raise ValueError(f"softening: expected a scalar length in m, got shape {_shape(softening)}")
-    sv = _concrete(softening)
-    if sv is not None and not (np.isfinite(sv) and sv >= 0):
-        raise ValueError(f"softening: expected a finite length >= 0 m, got {float(sv)!r}")
-    if kernel is not None and (not isinstance(kernel, str) or kernel not in KERNEL_CHOICES):
-        raise ValueError(f"kernel: unknown value {kernel!r}; expected None or one of {list(KERNEL_CHOICES)}")
-    if kernel is not None:
-        if sv is None or float(sv) != 0.0:
-            raise ValueError(
-                f"softening: must be 0 when kernel={kernel!r} is given (the kernel sets the softening "
-                f"through h), got {softening!r}"
-            )
-        if h is None:
-            raise ValueError(f"h: a smoothing length (scalar or ({n},)) is required with kernel={kernel!r}")
-        if _shape(h) not in ((), (n,)):
-            raise ValueError(f"h: expected a scalar or shape ({n},), got shape {_shape(h)}")
-        hv = _concrete(h)
-        if hv is not None and not (np.all(np.isfinite(hv)) and np.all(hv > 0)):
-            bad = hv[~(np.isfinite(hv) & (hv > 0))] if hv.ndim else hv
-            raise ValueError(f"h: expected finite smoothing lengths > 0 m, got {np.ravel(bad)[:3].tolist()}")
-    if mask is not None:
-        if _shape(mask) != (n,):
-            raise ValueError(f"mask: expected shape ({n},) of bool, got shape {_shape(mask)}")
-        if jnp.result_type(mask) != jnp.bool_:
-            raise ValueError(f"mask: expected dtype bool, got {jnp.result_type(mask)}")
-    tv = _concrete(theta)
-    if tv is not None and not (np.ndim(tv) == 0 and np.isfinite(tv) and tv > 0):
-        raise ValueError(f"theta: expected a scalar opening angle > 0, got {theta!r}")
-    return n
-
-
-def _lengths(model: PairModel, softening, h):
-    """(scalar length, per-particle h or None) for the pair model."""
-    if model.form == "coulomb":
-        return 0.0, None
-    if model.form == "alpha":
-        return softening, None
-    if _shape(h) == ():
-        return h, None
-    return 0.0, h
-
-
-def _masked(charges, mask):
-    charges = jnp.asarray(charges)
-    return charges if mask is None else jnp.where(mask, charges, jnp.zeros_like(charges))
-
-
-def _tree_module():
-    try:
-        from . import tree  # noqa: PLC0415  (lazy: written by the tree helper)
-    except ImportError as exc:
-        raise ValueError(
-            "method: 'tree' needs jaxspark.field.tree, which could not be imported "
-            f"({exc}); use method='direct'"
-        ) from exc
-    return tree
-
-
 def _slab_field(positions, charges, softening, kernel, h, mask):
     """geometry "1d": sheets, exact Gauss (jaxspark.field.slab); any method gives the same sum."""
     from .slab import slab_field
@@ -249,7 +152,7 @@ def _slab_field(positions, charges, softening, kernel, h, mask):
     if kernel == "plummer":
         raise ValueError("kernel: 'plummer' has no sheet form in geometry '1d'; use None or an "
                          "SPH kernel (cubic, quintic, wendland_c2)")
-    sv = _concrete(softening)
+    sv = concrete(softening)
     if kernel is None and (sv is None or float(sv) != 0.0):
         raise ValueError(f"softening: sheets in geometry '1d' are bare or kernel-smeared; got "
                          f"softening={softening!r} (give kernel=... and h instead)")
@@ -259,10 +162,8 @@ def _slab_field(positions, charges, softening, kernel, h, mask):
 def _resolve_method(method, n, geometry):
     if method != "auto":
         return method
-    try:
-        from . import tree  # noqa: PLC0415
-    except ImportError:
-        return "direct"
+    from . import tree
+
     return tree.choose_method(n, geometry)
 
 
@@ -296,19 +197,20 @@ def electric_field(
     field is still computed). method "direct" (blocked all pairs), "tree" (jaxspark.field.tree),
     "auto" (tree.choose_method). Works under jit / vmap / grad.
     """
-    n = _check_common(positions, charges, geometry, softening, kernel, h, mask, method, theta)
+    n = check_common(positions, charges, geometry, softening, kernel, h, mask, method, theta)
     if geometry == "1d":
         return _slab_field(positions, charges, softening, kernel, h, mask)
     method = _resolve_method(method, n, geometry)
     if method == "tree":
-        tree = _tree_module()
+        from . import tree
+
         return tree.tree_electric_field(
             positions, charges, geometry=geometry, softening=softening, kernel=kernel, h=h, theta=theta, mask=mask
         )
     model = resolve_pair_model(geometry, softening, kernel)
-    length, hv = _lengths(model, softening, h)
+    length, hv = softening_lengths(model, softening, h)
     return direct_sum(
-        model, positions, positions, _masked(charges, mask), length,
+        model, positions, positions, masked(charges, mask), length,
         kind="field", source_h=hv, target_h=hv, exclude_self=False,
     )
 
@@ -333,32 +235,22 @@ def electric_potential(
     1 m: a line charge gives -lam ln(r / 1 m) / (2 pi eps0). The interaction energy is
     U = 1/2 sum_k Q_k phi_k.
     """
-    n = _check_common(positions, charges, geometry, softening, kernel, h, mask, method, theta)
+    n = check_common(positions, charges, geometry, softening, kernel, h, mask, method, theta)
     method = _resolve_method(method, n, geometry)
     if method == "tree":
-        tree = _tree_module()
+        from . import tree
+
         if not hasattr(tree, "tree_electric_potential"):
             raise ValueError("method: 'tree' has no potential (jaxspark.field.tree.tree_electric_potential missing); use method='direct'")
         return tree.tree_electric_potential(
             positions, charges, geometry=geometry, softening=softening, kernel=kernel, h=h, theta=theta, mask=mask
         )
     model = resolve_pair_model(geometry, softening, kernel)
-    length, hv = _lengths(model, softening, h)
+    length, hv = softening_lengths(model, softening, h)
     return direct_sum(
-        model, positions, positions, _masked(charges, mask), length,
+        model, positions, positions, masked(charges, mask), length,
         kind="potential", source_h=hv, target_h=hv, exclude_self=geometry != "axisym",
     )
-
-
-def _check_targets(targets, positions, geometry, target_h, h):
-    check_geometry(geometry)
-    m = _check_points("targets", targets, geometry)
-    if target_h is not None:
-        if h is None or _shape(h) == ():
-            raise ValueError("target_h: only meaningful with a per-particle h of shape (N,)")
-        if _shape(target_h) != (m,):
-            raise ValueError(f"target_h: expected shape ({m},), got shape {_shape(target_h)}")
-    return m
 
 
 def field_at(
@@ -379,12 +271,12 @@ def field_at(
     (h_i + h_j)/2 with ``target_h`` (M,) given (then it matches ``electric_field`` at the
     particles). With bare Coulomb a target exactly on a source skips that pair.
     """
-    _check_common(positions, charges, geometry, softening, kernel, h, mask, "direct", 0.5)
-    _check_targets(targets, positions, geometry, target_h, h)
+    check_common(positions, charges, geometry, softening, kernel, h, mask, "direct", 0.5)
+    check_targets(targets, positions, geometry, target_h, h)
     model = resolve_pair_model(geometry, softening, kernel)
-    length, hv = _lengths(model, softening, h)
+    length, hv = softening_lengths(model, softening, h)
     return direct_sum(
-        model, targets, positions, _masked(charges, mask), length,
+        model, targets, positions, masked(charges, mask), length,
         kind="field", source_h=hv, target_h=target_h, exclude_self=False,
     )
 
@@ -402,11 +294,11 @@ def potential_at(
     target_h=None,
 ):
     """Potential at arbitrary target points (M,) [V] from all particles (see ``field_at``)."""
-    _check_common(positions, charges, geometry, softening, kernel, h, mask, "direct", 0.5)
-    _check_targets(targets, positions, geometry, target_h, h)
+    check_common(positions, charges, geometry, softening, kernel, h, mask, "direct", 0.5)
+    check_targets(targets, positions, geometry, target_h, h)
     model = resolve_pair_model(geometry, softening, kernel)
-    length, hv = _lengths(model, softening, h)
+    length, hv = softening_lengths(model, softening, h)
     return direct_sum(
-        model, targets, positions, _masked(charges, mask), length,
+        model, targets, positions, masked(charges, mask), length,
         kind="potential", source_h=hv, target_h=target_h, exclude_self=False,
     )

@@ -12,7 +12,7 @@ Springel 2005, MNRAS 364, 1105).
 
 Key: J. Skilling, "Programming the Hilbert curve", AIP Conf. Proc. 707, 381 (2004): the
 "axes to transpose" transform of the per-axis cell indices, then the same bit interleave as the
-Morton key (``morton._interleave``), split into two uint32 words (works without x64):
+Morton key (``morton.interleave``), split into two uint32 words (works without x64):
 
     3-D: 20 bits per axis (2 x 30-bit words),  2-D: 30 bits per axis (2 x 30-bit words).
 """
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .morton import _interleave, cell_halves, sort_by_keys
+from .morton import interleave, cell_halves, sort_by_keys
 
 __all__ = ["hilbert_transpose", "hilbert_keys", "hilbert_order"]
 
@@ -57,7 +57,7 @@ def hilbert_keys(positions, origin=None, side=None):
     top, bot, half = cell_halves(positions, origin, side, "Hilbert")
     T = hilbert_transpose([(t << half) | b for t, b in zip(top, bot)], 2 * half)
     mask = jnp.uint32((1 << half) - 1)
-    return _interleave([t >> half for t in T]), _interleave([t & mask for t in T])
+    return interleave([t >> half for t in T]), interleave([t & mask for t in T])
 
 
 def hilbert_order(positions, origin=None, side=None):

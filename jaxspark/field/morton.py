@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["BITS", "bounding_cube", "cell_halves", "sort_by_keys", "morton_keys", "morton_order"]
+__all__ = ["BITS", "bounding_cube", "cell_halves", "sort_by_keys", "interleave", "morton_keys", "morton_order"]
 
 BITS = {2: 30, 3: 20}
 
@@ -41,7 +41,7 @@ def _part1by2(x):
     return x
 
 
-def _interleave(cells):
+def interleave(cells):
     """Bit-interleave per-axis uint32 words (each at most 30/d bits) into one uint32."""
     d = len(cells)
     if d == 3:
@@ -97,7 +97,7 @@ def sort_by_keys(hi, lo):
 def morton_keys(positions, origin=None, side=None):
     """(hi, lo) uint32 Morton words of ``positions`` (N, d), d in {2, 3}, in the cube (origin, side)."""
     top, bot, _ = cell_halves(positions, origin, side, "Morton")
-    return _interleave(top), _interleave(bot)
+    return interleave(top), interleave(bot)
 
 
 def morton_order(positions, origin=None, side=None):

@@ -50,7 +50,7 @@ _N_SMALL = 10
 @partial(jax.custom_jvp, nondiff_argnums=(2,))
 def _kg(m, kc, n_iter: int):
     """K(m), G(m) = (K - E)/m by the (non-differentiated) AGM of ``jaxspark.field.axisym``."""
-    return axisym._agm_kg(m, kc, n_iter)
+    return axisym.agm_kg(m, kc, n_iter)
 
 
 @_kg.defjvp
@@ -66,7 +66,7 @@ def _kg_jvp(n_iter, primals, tangents):
     dg_closed = (k - g * (1.0 + kc2)) / (2.0 * ms * kc2)
     mm = jnp.where(big, 0.0, m)
     dg_series = jnp.zeros_like(mm)
-    for c in reversed(axisym._DG_SERIES[:_N_SMALL]):
+    for c in reversed(axisym.DG_SERIES[:_N_SMALL]):
         dg_series = dg_series * mm + c
     return (k, g), ((k - g) / (2.0 * kc2) * dm, jnp.where(big, dg_closed, dg_series) * dm)
 

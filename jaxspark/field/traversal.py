@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["InteractionLists", "interaction_lists", "exact_caps", "is_dense", "count_pairs_host", "n_pairs_max"]
+__all__ = ["InteractionLists", "interaction_lists", "exact_caps", "is_dense", "count_pairs_host", "n_pairs_max", "prefix_sum"]
 
 
 class InteractionLists(NamedTuple):
@@ -62,7 +62,7 @@ def is_dense(level: int, caps_far, caps_near) -> bool:
     return 4**level <= caps_far[level] and 4**level <= caps_near[level]
 
 
-def _prefix_sum(mask, block: int = 1024):
+def prefix_sum(mask, block: int = 1024):
     """Inclusive prefix sum (int32) of a bool vector, blocked (faster on XLA:CPU)."""
     m = mask.shape[0]
     if m <= block:
@@ -137,8 +137,8 @@ def interaction_lists(centres, radii, hmax, theta, support, caps_far, caps_near)
             A = jnp.right_shift(k, lev)
             B = jnp.bitwise_and(k, n_l - 1)
             acc, nxt = acc.reshape(-1), nxt.reshape(-1)
-            cn = _prefix_sum(nxt)
-            cf = _prefix_sum(acc)
+            cn = prefix_sum(nxt)
+            cf = prefix_sum(acc)
             pos_far, pos_near = cf - 1, cn - 1
             far_keep = acc
             fcount, ncount = cf[-1], cn[-1]
@@ -165,7 +165,7 @@ def interaction_lists(centres, radii, hmax, theta, support, caps_far, caps_near)
             mirror = jnp.repeat(nA == nB, 4) & (jnp.tile(i2 > j2, P))  # (2A+1, 2A): dropped
             nxt = valid & ~ok & ~mirror
             # every valid candidate is near or "far": positions of far ones follow from cn
-            cn = _prefix_sum(nxt)
+            cn = prefix_sum(nxt)
             idx = jnp.arange(A.shape[0], dtype=jnp.int32)
             pos_far, pos_near = idx - cn, cn - 1
             far_keep = valid & ~nxt

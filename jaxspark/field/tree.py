@@ -35,8 +35,7 @@ import numpy as np
 
 from ..geometry import check_geometry
 from ..kernels import get_kernel
-from .._checks import concrete as _concrete
-from .direct import _check_common, _lengths, _masked
+from ._inputs import check_common, masked, softening_lengths
 from .pair import PairModel, coulomb_constant, pair_length, point_field_factor, point_potential_factor
 from .pair import resolve_pair_model
 from . import axisym
@@ -44,7 +43,7 @@ from .multipole import evaluate_locals, expansion, green_derivatives, locals_to_
 from .multipole import taylor_coefficients, tree_moments
 from .ring_multipole import ring_m2l
 from .spatial_tree import Tree, TreeLayout, build_tree, real_slots, tree_layout
-from .traversal import _prefix_sum, count_pairs_host, interaction_lists
+from .traversal import prefix_sum, count_pairs_host, interaction_lists
 
 __all__ = [
     "tree_electric_field",
@@ -311,8 +310,8 @@ def _order_near_pairs(cfg: _Config, tree: Tree, A, B, length):
     hard = valid & ~soft
     n_soft = jnp.sum(soft, dtype=jnp.int32)
     n_valid = jnp.sum(valid, dtype=jnp.int32)
-    pos = jnp.where(soft, _prefix_sum(soft) - 1,
-                    jnp.where(hard, n_soft + _prefix_sum(hard) - 1, n_valid + _prefix_sum(~valid) - 1))
+    pos = jnp.where(soft, prefix_sum(soft) - 1,
+                    jnp.where(hard, n_soft + prefix_sum(hard) - 1, n_valid + prefix_sum(~valid) - 1))
     inv = jnp.zeros_like(pos).at[pos].set(jnp.arange(pos.shape[0], dtype=pos.dtype))
     return A[inv], B[inv], soft[inv]
 
@@ -326,7 +325,7 @@ def _compact_pairs(A, B, empty: int):
     only empty slots are then skipped. A compaction by prefix sums, no sort."""
     valid = A < empty
     n_valid = jnp.sum(valid, dtype=jnp.int32)
-    pos = jnp.where(valid, _prefix_sum(valid) - 1, n_valid + _prefix_sum(~valid) - 1)
+    pos = jnp.where(valid, prefix_sum(valid) - 1, n_valid + prefix_sum(~valid) - 1)
     inv = jnp.zeros_like(pos).at[pos].set(jnp.arange(pos.shape[0], dtype=pos.dtype))
     return A[inv], B[inv]
 
@@ -543,10 +542,10 @@ def plan_capacity(
     theta = _check_theta(theta)
     decay = _check_theta_decay(theta_decay)
     positions = jnp.asarray(positions)
-    n = _check_common(positions, jnp.zeros(positions.shape[:1]), geometry, softening, kernel, h, None, "tree", theta)
+    n = check_common(positions, jnp.zeros(positions.shape[:1]), geometry, softening, kernel, h, None, "tree", theta)
     dtype = jnp.result_type(positions, float)
     model = resolve_pair_model(geometry, softening, kernel)
-    length, hv = _lengths(model, softening, h)
+    length, hv = softening_lengths(model, softening, h)
     layout = tree_layout(n, positions.shape[1], leaf_size, max_depth)
     _, support = _far_kind(model, hv is not None)
     hv = None if hv is None else jnp.asarray(hv, dtype)
@@ -564,13 +563,13 @@ def _tree_eval(kind, positions, charges, geometry, softening, kernel, h, theta, 
         )
     theta = _check_theta(theta)
     decay = _check_theta_decay(theta_decay)
-    n = _check_common(positions, charges, geometry, softening, kernel, h, mask, "tree", theta)
+    n = check_common(positions, charges, geometry, softening, kernel, h, mask, "tree", theta)
     positions = jnp.asarray(positions)
     dtype = jnp.result_type(positions, charges, float)
     positions = positions.astype(dtype)
-    charges = _masked(jnp.asarray(charges, dtype), mask)
+    charges = masked(jnp.asarray(charges, dtype), mask)
     model = resolve_pair_model(geometry, softening, kernel)
-    length, hv = _lengths(model, softening, h)
+    length, hv = softening_lengths(model, softening, h)
     length = jnp.asarray(length, dtype)
     hv = None if hv is None else jnp.asarray(hv, dtype)
     d = positions.shape[1]
