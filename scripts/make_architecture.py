@@ -28,8 +28,8 @@ OUTPUT = os.path.join(ROOT, "docs", "architecture.md")
 LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
     ("core", "units, geometry, kernels, the particle state, input checks",
      ("jaxspark._version", "jaxspark.units", "jaxspark.geometry", "jaxspark.kernels",
-      "jaxspark.state", "jaxspark.validate", "jaxspark.observables")),
-    ("numerics", "SPH sums, neighbour lists, the electric field",
+      "jaxspark.validate", "jaxspark.observables", "jaxspark.state")),
+    ("numerics", "SPH sums, neighbour lists, radial profiles, the electric field",
      ("jaxspark.sph", "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
       "jaxspark.field.*")),
     ("physics", "transport coefficients, chemistry",
@@ -38,25 +38,30 @@ LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
      ("jaxspark.scene",)),
     ("step", "one pure time step",
      ("jaxspark.step",)),
-    ("scenes", "built-in scenes and TOML scenes",
+    ("diagnostics", "whole-system diagnostics of a state or of a run file",
+     ("jaxspark.diagnostics", "jaxspark.readback")),
+    ("scenes", "the scene registry, built-in scenes, TOML scenes",
      ("jaxspark.scenes", "jaxspark.scenes.*", "jaxspark.toml_scene")),
-    ("output", "run summaries, H5MD files, figures",
-     ("jaxspark.diagnostics", "jaxspark.readback", "jaxspark.io", "jaxspark.plot")),
+    ("output", "H5MD files and checkpoints, figures",
+     ("jaxspark.io", "jaxspark.plot")),
     ("drivers", "runs, ensembles, calibration",
      ("jaxspark.run", "jaxspark.ensemble", "jaxspark.calibrate", "jaxspark.calibrate.*")),
-    ("interface", "the package's public names and the command line",
+    ("interface", "the package's public names, the command line",
      ("jaxspark", "jaxspark.cli")),
 )
 
 
 class Import(NamedTuple):
     """One resolved import: ``importer`` imports ``target`` (a module of the package), binding
-    ``names`` from it (empty for ``import x`` / ``from pkg import submodule``); ``line``."""
+    ``names`` from it (empty for ``import x`` / ``from pkg import submodule``) at ``line``;
+    ``via``: the module the statement names (``target`` itself, or a module inside the package
+    ``target`` that Python runs on the way)."""
 
     importer: str
     target: str
     names: Tuple[str, ...]
     line: int
+    via: str
 
 
 def module_files(root: str = ROOT, package: str = PACKAGE) -> Dict[str, str]:
@@ -110,9 +115,9 @@ def imports_of(name: str, files: Dict[str, str]) -> List[Import]:
 
     def add(target: str, names: Tuple[str, ...], line: int):
         for m in _with_parents(name, target, modules)[:-1]:
-            out.append(Import(name, m, (), line))  # the parent packages run on the way
+            out.append(Import(name, m, (), line, target))  # the parent packages run on the way
         if target in modules and target != name:
-            out.append(Import(name, target, names, line))
+            out.append(Import(name, target, names, line, target))
 
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -203,7 +208,7 @@ def private_uses(root: str = ROOT) -> List[Import]:
                 continue
             target = ".".join([alias[base.id]] + chain[::-1])
             if target in modules and target != name:
-                out.append(Import(name, target, (node.attr,), node.lineno))
+                out.append(Import(name, target, (node.attr,), node.lineno, target))
     return sorted(set(out))
 
 
@@ -213,13 +218,13 @@ def all_imports(root: str = ROOT) -> List[Import]:
 
 
 def import_graph(root: str = ROOT, *, ignore: Iterable[Tuple[str, str]] = ()) -> Dict[str, Set[str]]:
-    """{module: set of the package's modules it imports}, all modules as keys; ``ignore``: edges
-    (importer, target) left out."""
+    """{module: set of the package's modules it imports}, all modules as keys; ``ignore``:
+    (importer, module named by the statement) pairs left out, with the packages run on the way."""
     files = module_files(root)
     skip = set(ignore)
     graph: Dict[str, Set[str]] = {m: set() for m in files}
     for imp in all_imports(root):
-        if (imp.importer, imp.target) not in skip:
+        if (imp.importer, imp.via) not in skip:
             graph[imp.importer].add(imp.target)
     return graph
 
@@ -294,8 +299,16 @@ def layer_of(module: str) -> Optional[str]:
     return None
 
 
-def _node(module: str) -> str:
-    return module.replace(".", "_")
+def upward_imports(graph: Dict[str, Set[str]]) -> List[Tuple[str, str]]:
+    """Edges (a, b) where module a's layer lies below module b's (placed modules only)."""
+    order = [name for name, _, _ in LAYERS]
+    out = []
+    for a in sorted(graph):
+        for b in sorted(graph[a]):
+            la, lb = layer_of(a), layer_of(b)
+            if la and lb and order.index(la) < order.index(lb):
+                out.append((a, b))
+    return out
 
 
 def render(root: str = ROOT) -> str:
@@ -307,16 +320,22 @@ def render(root: str = ROOT) -> str:
     for m in sorted(graph):
         layer = layer_of(m)
         (members[layer] if layer else unplaced).append(m)
-    rank = {m: order.index(layer_of(m)) for m in graph if layer_of(m)}
+    between: Dict[Tuple[str, str], int] = {}
+    for a in graph:
+        for b in graph[a]:
+            la, lb = layer_of(a), layer_of(b)
+            if la and lb and la != lb:
+                between[(la, lb)] = between.get((la, lb), 0) + 1
+    cycles = strongly_connected(graph)
     lines = [
         "# Architecture",
         "",
         "<!-- generated by scripts/make_architecture.py from the import graph; do not edit -->",
         "",
-        "The package's modules in layers, lowest first. An arrow `a --> b` means that module `a`",
-        "imports module `b` (anywhere in the file, at module level or inside a function). A module",
-        "imports only modules of its own layer or of lower layers; the graph has no cycle "
-        "(tests/test_layers.py).",
+        "The modules of `jaxspark` in layers, lowest first. A module imports modules of its own",
+        "layer or of lower layers only (imports inside functions count too); tests/test_layers.py",
+        "checks that, that the graph has no cycle, that no module outside `jaxspark.scenes` imports",
+        "a particular scene, and that no module imports another's underscore names.",
         "",
         "| layer | holds | modules |",
         "|---|---|---|",
@@ -325,30 +344,31 @@ def render(root: str = ROOT) -> str:
         mods = ", ".join(f"`{m}`" for m in members[name]) or "-"
         lines.append(f"| {name} | {what} | {mods} |")
     if unplaced:
-        lines.append(f"| (unplaced) | not yet in a layer | {', '.join(f'`{m}`' for m in unplaced)} |")
-    lines += ["", "Imports between layers (module level and inside functions):", "", "```mermaid",
-              "flowchart BT"]
+        lines.append(f"| (unplaced) | not in a layer yet | {', '.join(f'`{m}`' for m in unplaced)} |")
+    lines += ["", "Imports between layers (an arrow `a --> b`: some module of `a` imports one of "
+              "`b`; the label counts the module pairs):", "", "```mermaid", "flowchart TD"]
+    for name, what, _ in LAYERS[::-1]:
+        if members[name]:
+            lines.append(f'  {name}["{name}: {what}"]')
+    for (la, lb), k in sorted(between.items(), key=lambda e: (-order.index(e[0][0]),
+                                                            -order.index(e[0][1]))):
+        lines.append(f"  {la} -->|{k}| {lb}")
+    lines += ["```", "", "What each module imports from the package:", ""]
     for name in order[::-1]:
         if not members[name]:
             continue
-        lines.append(f"  subgraph {name}")
+        lines += [f"**{name}**", ""]
         for m in members[name]:
-            lines.append(f"    {_node(m)}[\"{m}\"]")
-        lines.append("  end")
-    for a in sorted(graph):
-        for b in sorted(graph[a]):
-            if rank.get(a) is not None and rank.get(a) == rank.get(b):
-                continue  # imports inside one layer: listed below
-            lines.append(f"  {_node(a)} --> {_node(b)}")
-    lines += ["```", "", "Imports inside a layer:", ""]
-    for name in order:
-        pairs = [(a, b) for a in members[name] for b in sorted(graph[a]) if b in members[name]]
-        if pairs:
-            lines.append(f"- {name}: " + ", ".join(f"`{a}` -> `{b}`" for a, b in pairs))
-    cycles = strongly_connected(graph)
-    lines += ["", "Import cycles: " + ("none." if not cycles else "; ".join(
-        " -> ".join(cycle_path(graph, c)) for c in cycles)), ""]
-    return "\n".join(lines)
+            deps = ", ".join(f"`{b}`" for b in sorted(graph[m])) or "-"
+            lines.append(f"- `{m}`: {deps}")
+        lines.append("")
+    upward = upward_imports(graph)
+    lines.append("Imports that go up a layer: " + (", ".join(
+        f"`{a}` -> `{b}`" for a, b in upward) + "." if upward else "none."))
+    lines.append("")
+    lines.append("Import cycles: " + ("none." if not cycles else "; ".join(
+        " -> ".join(cycle_path(graph, c)) for c in cycles)))
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,61 @@
+"""The package's public names: ``import jaxspark`` gives the subpackages, the Scene and its parts,
+the state, the step and the drivers, and ``__all__`` lists exactly those."""
+
+import subprocess
+import sys
+import types
+
+import jaxspark
+
+MODULES = {"scenes", "field", "chemistry", "units", "ensemble", "calibrate"}
+CLASSES = {"Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField", "Solver", "Safety",
+           "State", "Result"}
+FUNCTIONS = {"make_state", "make_step", "simulate", "rollout"}
+
+
+def test_all_lists_the_public_names():
+    assert set(jaxspark.__all__) == MODULES | CLASSES | FUNCTIONS | {"__version__"}
+    assert len(jaxspark.__all__) == len(set(jaxspark.__all__))
+
+
+def test_names_resolve_to_the_defining_objects():
+    for name in MODULES:
+        mod = getattr(jaxspark, name)
+        assert isinstance(mod, types.ModuleType) and mod.__name__ == f"jaxspark.{name}"
+    from jaxspark import run, scene, state, step
+
+    assert jaxspark.Scene is scene.Scene and jaxspark.Safety is scene.Safety
+    assert jaxspark.ParticleSpecies is scene.ParticleSpecies and jaxspark.Solver is scene.Solver
+    assert jaxspark.Transport is scene.Transport and jaxspark.Gas is scene.Gas
+    assert jaxspark.ExternalField is scene.ExternalField
+    assert jaxspark.State is state.State and jaxspark.make_state is state.make_state
+    assert jaxspark.make_step is step.make_step
+    assert jaxspark.simulate is run.simulate and jaxspark.rollout is run.rollout
+    assert jaxspark.Result is run.Result
+    # the modules keep their own entry points under the names README and notebooks use
+    assert callable(jaxspark.ensemble.ensemble) and callable(jaxspark.calibrate.calibrate)
+    assert callable(jaxspark.scenes.get) and callable(jaxspark.field.electric_field)
+    assert callable(jaxspark.chemistry.air.morrow_lowke)
+    assert isinstance(jaxspark.__version__, str) and jaxspark.__version__.count(".") == 2
+
+
+def test_star_import_and_unknown_name():
+    ns = {}
+    exec("from jaxspark import *", ns)
+    assert set(jaxspark.__all__) <= set(ns)
+    try:
+        jaxspark.not_a_name
+    except AttributeError as exc:
+        assert "not_a_name" in str(exc)
+    else:
+        raise AssertionError("jaxspark.not_a_name should raise AttributeError")
+    assert MODULES <= set(dir(jaxspark))
+
+
+def test_subpackages_load_on_first_use():
+    """``import jaxspark`` leaves calibrate, ensemble, chemistry and scenes unimported."""
+    code = ("import sys, jaxspark; lazy = ['calibrate', 'ensemble', 'chemistry', 'scenes']; "
+            "print([m for m in lazy if 'jaxspark.' + m in sys.modules]); jaxspark.calibrate; "
+            "print('jaxspark.calibrate' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split("\n")[:2] == ["[]", "True"], out.stdout + out.stderr
