@@ -9,13 +9,16 @@ charge number held by the scene. Particles that leave the domain or are destroye
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import TYPE_CHECKING, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .geometry import check_geometry, spatial_dim
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Bool, Float, Int, Key, UInt32
 
 
 class State(NamedTuple):
@@ -35,18 +38,18 @@ class State(NamedTuple):
     key              PRNG key
     """
 
-    positions: jax.Array
-    velocities: jax.Array
-    species: jax.Array
-    counts: jax.Array
-    temperature: jax.Array
-    gas_temperature: jax.Array
-    vib_energy: jax.Array
-    h: jax.Array
-    alive: jax.Array
-    time: jax.Array
-    step: jax.Array
-    key: jax.Array
+    positions: Float[Array, "n d"]
+    velocities: Float[Array, "n d"]
+    species: Int[Array, " n"]
+    counts: Float[Array, " n"]
+    temperature: Float[Array, " n"]
+    gas_temperature: Float[Array, " n"]
+    vib_energy: Float[Array, " n"]
+    h: Float[Array, " n"]
+    alive: Bool[Array, " n"]
+    time: Float[Array, ""]
+    step: Int[Array, ""]
+    key: Key[Array, ""] | UInt32[Array, " 2"]
 
     @property
     def n_particles(self) -> int:
@@ -58,17 +61,17 @@ def _as_float(x):
 
 
 def make_state(
-    positions,
-    counts,
+    positions: Float[ArrayLike, "n d"],
+    counts: Float[ArrayLike, " n"],
     *,
     geometry: str = "3d",
-    species=None,
-    velocities=None,
-    temperature=300.0,
-    gas_temperature=300.0,
-    vib_energy=0.0,
-    h=None,
-    alive=None,
+    species: Optional[Int[ArrayLike, ""] | Int[ArrayLike, " n"]] = None,
+    velocities: Optional[Float[ArrayLike, "n d"]] = None,
+    temperature: Float[ArrayLike, ""] | Float[ArrayLike, " n"] = 300.0,
+    gas_temperature: Float[ArrayLike, ""] | Float[ArrayLike, " n"] = 300.0,
+    vib_energy: Float[ArrayLike, ""] | Float[ArrayLike, " n"] = 0.0,
+    h: Optional[Float[ArrayLike, ""] | Float[ArrayLike, " n"]] = None,
+    alive: Optional[Bool[ArrayLike, ""] | Bool[ArrayLike, " n"]] = None,
     time: float = 0.0,
     key: Optional[jax.Array] = None,
 ) -> State:

@@ -22,7 +22,7 @@ Details: docs/internals/step.md.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +33,9 @@ from . import transport as tr
 from .scene import LIMITERS, Scene
 from .state import State
 from .units import ELEMENTARY_CHARGE, EPS0, K_BOLTZMANN
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 __all__ = ["StepInfo", "Env", "Stepper", "make_step", "particle_charges", "LIMITER_INDEX"]
 
@@ -53,20 +56,20 @@ class StepInfo(NamedTuple):
     driver grows Solver.tree_capacity and recomputes the chunk).
     """
 
-    dt: jax.Array
-    limiter: jax.Array
-    dt_limits: jax.Array
-    work: jax.Array
-    joule: jax.Array
-    loss: jax.Array
-    pressure_work: jax.Array
-    count_energy: jax.Array
-    smoothing_energy: jax.Array
-    outflow_energy: jax.Array
-    outflow_charge: jax.Array
-    outflow_counts: jax.Array
-    chemistry_counts: jax.Array
-    overflow: jax.Array
+    dt: Float[Array, ""]
+    limiter: Int[Array, ""]
+    dt_limits: Float[Array, " limiters"]
+    work: Float[Array, ""]
+    joule: Float[Array, ""]
+    loss: Float[Array, ""]
+    pressure_work: Float[Array, ""]
+    count_energy: Float[Array, ""]
+    smoothing_energy: Float[Array, ""]
+    outflow_energy: Float[Array, ""]
+    outflow_charge: Float[Array, " species"]
+    outflow_counts: Float[Array, " species"]
+    chemistry_counts: Float[Array, " species"]
+    overflow: Bool[Array, ""]
     field_overflow: Any = False
 
 
@@ -105,7 +108,7 @@ class Stepper(NamedTuple):
     environment: Callable
 
 
-def particle_charges(scene: Scene, state: State) -> jax.Array:
+def particle_charges(scene: Scene, state: State) -> Float[Array, " n"]:
     """Q_k = e z_{s_k} counts_k, 0 for dead particles  [C] (C/m in 2d)."""
     z = jnp.asarray(scene.charge_numbers, state.counts.dtype)[state.species]
     return jnp.where(state.alive, ELEMENTARY_CHARGE * z * state.counts, 0.0)
@@ -384,7 +387,8 @@ def _safe_div(a, b):
     return jnp.where(ok, a / jnp.where(ok, b, 1.0), jnp.inf)
 
 
-def dt_limits(scene: Scene, state: State, env: Env, params, t_stop):
+def dt_limits(scene: Scene, state: State, env: Env, params, t_stop: Float[ArrayLike, ""]
+              ) -> Float[Array, " limiters"]:
     """Candidate time steps, one per jaxspark.scene.LIMITERS entry  [s] (inf where unused)."""
     sv = scene.solver
     sf = sv.safety

@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Tuple
+from typing import TYPE_CHECKING, Sequence, Tuple
 
-import jax
 import jax.numpy as jnp
 
 from .units import ELEMENTARY_CHARGE
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Float, Int
 
 __all__ = [
     "phi1",
@@ -63,21 +65,21 @@ _PHI2 = [(-1.0) ** k / math.factorial(k + 2) for k in range(20)]
 _PSI = [0.0] + [(-1.0) ** k * (2.0**k - 2.0) / math.factorial(k + 1) for k in range(2, 28)]
 
 
-def phi1(x):
+def phi1(x: Float[Array, "*s"]) -> Float[Array, "*s"]:
     """phi1(x) = (1 - exp(-x)) / x, phi1(0) = 1 (x >= 0)."""
     small = x < _SERIES_X
     xs = jnp.where(small, 1.0, x)
     return jnp.where(small, _series(x, _PHI1), -jnp.expm1(-xs) / xs)
 
 
-def phi2(x):
+def phi2(x: Float[Array, "*s"]) -> Float[Array, "*s"]:
     """phi2(x) = (x - 1 + exp(-x)) / x^2 = (1 - phi1(x)) / x, phi2(0) = 1/2 (x >= 0)."""
     small = x < _SERIES_X
     xs = jnp.where(small, 1.0, x)
     return jnp.where(small, _series(x, _PHI2), (xs + jnp.expm1(-xs)) / (xs * xs))
 
 
-def psi_drag(x):
+def psi_drag(x: Float[Array, "*s"]) -> Float[Array, "*s"]:
     """psi(x) = (1 - 2 phi1(x) + phi1(2x)) / x, psi(0) = 0 (x >= 0), ~x/3 for small x."""
     small = x < _SERIES_X
     xs = jnp.where(small, 1.0, x)
@@ -85,12 +87,13 @@ def psi_drag(x):
     return jnp.where(small, _series(x, _PSI), direct)
 
 
-def drift_velocity(E, mobility, charge_sign):
+def drift_velocity(E: Float[Array, "n d"], mobility: Float[Array, " n"], charge_sign: Float[Array, " n"]) -> Float[Array, "n d"]:
     """Local-field drift v = sign(z) mu E  [m/s]; E (N, d) V/m, mobility (N,) m^2/(V s)."""
     return (charge_sign * mobility)[:, None] * E
 
 
-def exact_drag_update(v0, accel, nu, dt) -> Tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+def exact_drag_update(v0: Float[Array, "n d"], accel: Float[Array, "n d"], nu: Float[Array, " n"], dt: Float[ArrayLike, ""]
+                      ) -> Tuple[Float[Array, "n d"], Float[Array, "n d"], Float[Array, " n"], Float[Array, " n"]]:
     """Exact solution of dv/dt = a - nu v over dt (a, nu fixed)  [SI].
 
     v0, accel (N, d) m/s, m/s^2; nu (N,) 1/s (>= 0; 0 is ballistic); dt scalar s.
@@ -117,7 +120,8 @@ def exact_drag_update(v0, accel, nu, dt) -> Tuple[jax.Array, jax.Array, jax.Arra
     return v1, dx, diss, work
 
 
-def energy_update(T0, T_gas, heating, counts_abs, nu_energy, g, dt):
+def energy_update(T0: Float[Array, " n"], T_gas: Float[Array, " n"], heating: Float[Array, " n"], counts_abs: Float[Array, " n"], nu_energy: Float[Array, " n"],
+                  g: float, dt: Float[ArrayLike, ""]) -> Tuple[Float[Array, " n"], Float[Array, " n"]]:
     """Eq. 3 for one particle, exactly over dt with the heating power and T_gas fixed.
 
     (3/2) k |c| dT/dt = (1 - g) H - |c| nu' k (T - T_gas);  T0, T_gas K; heating H W;
@@ -140,7 +144,8 @@ def energy_update(T0, T_gas, heating, counts_abs, nu_energy, g, dt):
     return T1, loss
 
 
-def vibrational_update(vib0, heating, g, tau, dt):
+def vibrational_update(vib0: Float[Array, " n"], heating: Float[Array, " n"], g: float, tau: float, dt: Float[ArrayLike, ""]
+                       ) -> Tuple[Float[Array, " n"], Float[Array, " n"]]:
     """d(vib)/dt = g H - vib / tau exactly over dt; returns (vib1, relaxed energy to gas, J).
 
     vib1 = vib0 e^-y + g H dt phi1(y), relaxed = vib0 y phi1(y) + g H dt y phi2(y), y = dt/tau
@@ -153,7 +158,7 @@ def vibrational_update(vib0, heating, g, tau, dt):
 
 
 # --- per-particle coefficients from the scene ------------------------------------------------
-def species_table(scene, values, dtype=None):
+def species_table(scene, values: Sequence[float], dtype=None) -> Float[Array, " species"]:
     """A (S,) array of per-species static numbers (helper: index it with state.species)."""
     return jnp.asarray(values, dtype=dtype if dtype is not None else jnp.result_type(float))
 
@@ -195,7 +200,7 @@ def _model_diffusion(sp, model, E_abs, N_gas):
     return analytic_air(E_abs, N_gas).diffusion
 
 
-def species_mobility(scene, params, species, E_abs, N_gas):
+def species_mobility(scene, params: dict, species: Int[Array, " n"], E_abs: Float[Array, " n"], N_gas: Float[Array, " n"]) -> Float[Array, " n"]:
     """|mu| per particle [m^2/(V s)] (0 for immobile species), times exp(params log_mobility).
 
     Momentum species without a given mobility: mu = |z| e / (m nu).
@@ -217,7 +222,8 @@ def species_mobility(scene, params, species, E_abs, N_gas):
     return _per_particle(scene, species, fn, E_abs, N_gas)
 
 
-def species_collision_frequency(scene, params, species, E_abs, N_gas):
+def species_collision_frequency(scene, params: dict, species: Int[Array, " n"], E_abs: Float[Array, " n"],
+                                N_gas: Float[Array, " n"]) -> Float[Array, " n"]:
     """Momentum-transfer frequency nu per particle [1/s] (momentum species; 0 otherwise).
 
     nu = collision_frequency exp(-log_mobility) if given, else |z| e / (m mu(E)).
@@ -236,7 +242,7 @@ def species_collision_frequency(scene, params, species, E_abs, N_gas):
     return _per_particle(scene, species, fn, E_abs, N_gas)
 
 
-def species_diffusion(scene, params, species, E_abs, N_gas):
+def species_diffusion(scene, params: dict, species: Int[Array, " n"], E_abs: Float[Array, " n"], N_gas: Float[Array, " n"]) -> Float[Array, " n"]:
     """D per particle [m^2/s], times exp(params log_diffusion)."""
     logd = params["log_diffusion"]
 

@@ -59,3 +59,43 @@ def test_subpackages_load_on_first_use():
             "print('jaxspark.calibrate' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split("\n")[:2] == ["[]", "True"], out.stdout + out.stderr
+
+
+ANNOTATED = ["jaxspark.state", "jaxspark.step", "jaxspark.transport", "jaxspark.field.direct",
+             "jaxspark.field.axisym", "jaxspark.field.pair", "jaxspark.field.external",
+             "jaxspark.chemistry.air", "jaxspark.chemistry.mechanism",
+             "jaxspark.chemistry.integrate"]
+
+
+def test_shape_annotations_evaluate():
+    """The jaxtyping annotations (imported for type checkers only) are well formed: every
+    annotation of the public functions, methods and NamedTuple fields evaluates."""
+    import importlib
+    import inspect
+    import typing
+
+    import jaxtyping
+
+    extra = {k: getattr(jaxtyping, k) for k in ("Array", "ArrayLike", "Bool", "Float", "Int",
+                                                 "Key", "UInt32")}
+    seen = 0
+    for name in ANNOTATED:
+        mod = importlib.import_module(name)
+        ns = {**vars(mod), **extra}
+        for attr, obj in list(vars(mod).items()):
+            if attr.startswith("_"):
+                continue
+            if getattr(obj, "__module__", None) != name:
+                continue
+            targets = [obj]
+            if inspect.isclass(obj):
+                targets += [m for _, m in inspect.getmembers(obj, inspect.isfunction)
+                            if m.__qualname__.startswith(obj.__name__ + ".")]
+            for t in targets:
+                if callable(t) or inspect.isclass(t):
+                    typing.get_type_hints(t, globalns=ns)
+                    seen += 1
+    assert seen > 80
+    hints = typing.get_type_hints(__import__("jaxspark").field.electric_field,
+                                  globalns={**vars(importlib.import_module("jaxspark.field.direct")), **extra})
+    assert "n d" in str(hints["positions"]) and "n d" in str(hints["return"])

@@ -43,11 +43,14 @@ Sources
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax.numpy as jnp
 
 from ..units import K_BOLTZMANN, TOWNSEND
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Float
 
 # --- reference densities ---------------------------------------------------------------------
 N0_MORROW_LOWKE = 2.5e25  # m^-3 (2.5e19 cm^-3), reference density of the Morrow–Lowke fits
@@ -61,7 +64,7 @@ BETA_ELECTRON_ION = 2.0e-13  # m^3/s
 BETA_ION_ION = 2.0e-13  # m^3/s
 
 
-def reduced_field(E, N):
+def reduced_field(E: Float[ArrayLike, "*s"], N: Float[ArrayLike, "*s"]) -> Float[Array, "*s"]:
     """E/N in Td from |E| (V/m) and N (m^-3); float32-safe (never forms E/N in V m^2)."""
     E = jnp.abs(jnp.asarray(E))
     N = jnp.asarray(N)
@@ -199,7 +202,8 @@ class MorrowLowkeCoefficients(NamedTuple):
         return (self.alpha - self.eta) * self.drift_velocity
 
 
-def morrow_lowke(E, N=N0_MORROW_LOWKE, *, published: bool = False) -> MorrowLowkeCoefficients:
+def morrow_lowke(E: Float[ArrayLike, "*s"], N: Float[ArrayLike, "*s"] = N0_MORROW_LOWKE, *,
+                 published: bool = False) -> MorrowLowkeCoefficients:
     """Morrow–Lowke (1997) dry-air coefficients at |E| (V/m) and gas density N (m^-3).
 
     Returns a MorrowLowkeCoefficients (SI). Default: the smooth (C2 in E/N) model, equal to
@@ -295,7 +299,7 @@ def _analytic_at_n1(E1):
     return mu, dif, alpha
 
 
-def analytic_air(E, N=N1_ANALYTIC) -> AnalyticAirCoefficients:
+def analytic_air(E: Float[ArrayLike, "*s"], N: Float[ArrayLike, "*s"] = N1_ANALYTIC) -> AnalyticAirCoefficients:
     """Analytic air model (Bagheri et al. 2018) at |E| (V/m) and N (m^-3), SI out.
 
     Exact at N = N1 (1 bar, 300 K); other N by E/N similarity (see the module docstring).

@@ -23,13 +23,16 @@ Substep rules, stability limits and the derivations: docs/internals/chemistry.in
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .mechanism import DENSITY_UNIT, TIME_UNIT, Mechanism, make_conditions
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import ArrayLike, Float
 
 METHODS = ("rosenbrock", "exponential", "kvaerno5", "kencarp", "euler")
 ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
@@ -49,15 +52,15 @@ def _default_tols(dtype):
 
 def integrate(
     mechanism: Mechanism,
-    densities,
-    E_abs,
-    N_gas,
-    T_gas,
-    dt,
+    densities: Float[ArrayLike, "p species"],
+    E_abs: Float[ArrayLike, ""] | Float[ArrayLike, " p"],
+    N_gas: Float[ArrayLike, ""] | Float[ArrayLike, " p"],
+    T_gas: Float[ArrayLike, ""] | Float[ArrayLike, " p"],
+    dt: Float[ArrayLike, ""] | Float[ArrayLike, " p"],
     params=None,
     *,
     method: str = "rosenbrock",
-    T_e=None,
+    T_e: Optional[Float[ArrayLike, ""] | Float[ArrayLike, " p"]] = None,
     substeps: Optional[int] = None,
     rtol: Optional[float] = None,
     atol: Optional[float] = None,
@@ -166,8 +169,8 @@ def integrate(
     return out[0] if len(out) == 1 else out
 
 
-def recommended_substeps(mechanism: Mechanism, E_max, N_gas, dt, *, method: str = "rosenbrock",
-                         T_gas=300.0, target: Optional[float] = None, max_substeps: int = 4096) -> int:
+def recommended_substeps(mechanism: Mechanism, E_max: Float[ArrayLike, "*s"], N_gas: float, dt: float, *,
+                         method: str = "rosenbrock", T_gas: float = 300.0, target: Optional[float] = None, max_substeps: int = 4096) -> int:
     """Host helper: a static substep count for the fixed-substep paths, from the fastest
     growth (non-stiff) first-order frequency nu at |E| = E_max: ceil(nu dt / target), with
     target 0.1 for "rosenbrock" / "euler" (ROS2's growth error per substep is ~ z^3/6) and 3.0

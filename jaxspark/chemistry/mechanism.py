@@ -28,7 +28,7 @@ import math
 import re
 from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import NamedTuple, Optional, Sequence, Union
+from typing import TYPE_CHECKING, NamedTuple, Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +38,9 @@ from .._checks import did_you_mean as _nearest
 from ..units import AMU, ELECTRON_MASS, ELEMENTARY_CHARGE, K_BOLTZMANN, TOWNSEND
 from . import air as _air
 from .tables import Table
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Bool, Float
 
 # --- internal units ----------------------------------------------------------------------
 DENSITY_UNIT = 1e18  # m^-3
@@ -57,7 +60,7 @@ class Conditions(NamedTuple):
     t_e: jax.Array
 
 
-def make_conditions(E_abs, N_gas, T_gas, T_e=None) -> Conditions:
+def make_conditions(E_abs: Float[ArrayLike, "*batch"], N_gas: Float[ArrayLike, "*batch"], T_gas: Float[ArrayLike, "*batch"], T_e: Optional[Float[ArrayLike, "*batch"]] = None) -> Conditions:
     """SI (V/m, m^-3, K, K) -> Conditions; T_e defaults to T_gas."""
     E_abs = jnp.abs(jnp.asarray(E_abs))
     N_gas = jnp.asarray(N_gas)
@@ -572,7 +575,8 @@ class Mechanism:
         return arr
 
     # ---- rates in internal units (used by the integrators) ----
-    def scaled_coefficients(self, cond: Conditions, logm):
+    def scaled_coefficients(self, cond: Conditions, logm: Float[ArrayLike, "*#batch reactions"]
+                            ) -> Float[Array, "*batch reactions"]:
         """(..., R) scaled rate coefficients k'_j exp(m_j)."""
         if self.n_reactions == 0:
             return jnp.zeros(jnp.shape(cond.td) + (0,), jnp.result_type(cond.td, float))
@@ -581,7 +585,8 @@ class Mechanism:
         k = jnp.stack([jnp.broadcast_to(kk, shape) for kk in ks], axis=-1)
         return k * jnp.exp(logm)
 
-    def scaled_rates(self, y, k):
+    def scaled_rates(self, y: Float[Array, "*batch species"], k: Float[Array, "*batch reactions"]
+                     ) -> Float[Array, "*batch reactions"]:
         """(..., R) reaction rates r_j = k_j prod n_s in internal units; y (..., S), k (..., R)."""
         if self.n_reactions == 0:
             return jnp.zeros(y.shape[:-1] + (0,), y.dtype)
@@ -593,7 +598,8 @@ class Mechanism:
             cols.append(r)
         return jnp.stack(cols, axis=-1)
 
-    def scaled_rate_jacobian(self, y, k):
+    def scaled_rate_jacobian(self, y: Float[Array, "*batch species"], k: Float[Array, "*batch reactions"]
+                             ) -> Float[Array, "*batch reactions species"]:
         """(..., R, S) d r_j / d n_s of the mass-action rates, written out (no autodiff: the
         fast integrators use it inside their substeps, where it keeps compiles and reverse
         mode cheap): sum over the positions p of s among the reactants of k_j prod_{q != p}."""
@@ -613,7 +619,8 @@ class Mechanism:
             return jnp.zeros(y.shape[:-1] + (0, S), y.dtype)
         return jnp.stack(rows, axis=-2)
 
-    def scaled_rhs(self, y, k, mask=None):
+    def scaled_rhs(self, y: Float[Array, "*batch species"], k: Float[Array, "*batch reactions"],
+                   mask: Optional[Bool[ArrayLike, " reactions"]] = None) -> Float[Array, "*batch species"]:
         """(..., S) dn/dt in internal units; ``mask`` (R,) bool keeps only those reactions."""
         r = self.scaled_rates(y, k)
         nu = self.stoichiometry if mask is None else self.stoichiometry * np.asarray(mask)[None]
@@ -631,7 +638,8 @@ class Mechanism:
         k = self.scaled_coefficients(cond, self.log_multipliers(params, dtype))
         return n.astype(dtype) / DENSITY_UNIT, k
 
-    def rate_coefficients(self, E_abs, N_gas, T_gas, T_e=None, params=None):
+    def rate_coefficients(self, E_abs: Float[ArrayLike, "*batch"], N_gas: Float[ArrayLike, "*batch"], T_gas: Float[ArrayLike, "*batch"], T_e: Optional[Float[ArrayLike, "*batch"]] = None,
+                          params=None) -> Float[Array, "*batch reactions"]:
         """(..., R) SI rate coefficients k_j exp(m_j) [m^{3(q-1)}/s]. Three-body values
         underflow float32: use float64 here (the integrators never form these)."""
         dtype = jnp.result_type(jnp.asarray(E_abs), float)
@@ -641,17 +649,20 @@ class Mechanism:
         conv = np.array([1.0 / _scale_factor(q) for q in self.orders], dtype=float)
         return k * jnp.asarray(conv, dtype)
 
-    def reaction_rates(self, densities, E_abs, N_gas, T_gas, T_e=None, params=None):
+    def reaction_rates(self, densities: Float[ArrayLike, "*batch species"], E_abs: Float[ArrayLike, "*batch"], N_gas: Float[ArrayLike, "*batch"], T_gas: Float[ArrayLike, "*batch"],
+                       T_e: Optional[Float[ArrayLike, "*batch"]] = None, params=None) -> Float[Array, "*batch reactions"]:
         """(..., R) SI reaction rates r_j [m^-3 s^-1] (per particle: vmappable)."""
         y, k = self._prep(densities, E_abs, N_gas, T_gas, T_e, params)
         return self.scaled_rates(y, k) * (DENSITY_UNIT / TIME_UNIT)
 
-    def source(self, densities, E_abs, N_gas, T_gas, T_e=None, params=None):
+    def source(self, densities: Float[ArrayLike, "*batch species"], E_abs: Float[ArrayLike, "*batch"], N_gas: Float[ArrayLike, "*batch"], T_gas: Float[ArrayLike, "*batch"], T_e: Optional[Float[ArrayLike, "*batch"]] = None,
+               params=None) -> Float[Array, "*batch species"]:
         """(..., S) dn/dt [m^-3 s^-1] at densities (..., S) m^-3, |E| V/m, N m^-3, T K."""
         y, k = self._prep(densities, E_abs, N_gas, T_gas, T_e, params)
         return self.scaled_rhs(y, k) * (DENSITY_UNIT / TIME_UNIT)
 
-    def charge_source(self, densities, E_abs, N_gas, T_gas, T_e=None, params=None):
+    def charge_source(self, densities: Float[ArrayLike, "*batch species"], E_abs: Float[ArrayLike, "*batch"], N_gas: Float[ArrayLike, "*batch"], T_gas: Float[ArrayLike, "*batch"],
+                      T_e: Optional[Float[ArrayLike, "*batch"]] = None, params=None) -> Float[Array, "*batch"]:
         """(...,) sum_s z_s dn_s/dt [elementary charges m^-3 s^-1]: 0 for charge-conserving
         mechanisms (identically, by construction); the net-charge source otherwise."""
         s = self.source(densities, E_abs, N_gas, T_gas, T_e, params)

@@ -22,11 +22,15 @@ from __future__ import annotations
 
 import math
 from functools import partial
+from typing import TYPE_CHECKING, Optional
 
 import jax
 import jax.numpy as jnp
 
 from ..kernels import softened_charge
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Float
 
 __all__ = [
     "ellipke",
@@ -105,7 +109,8 @@ def _dg_dm(m, kc2, k, g):
     return jnp.where(big, dg_closed, dg_series)
 
 
-def ellipke(m, kc=None, n_iter: int | None = None):
+def ellipke(m: Float[ArrayLike, "*s"], kc: Optional[Float[ArrayLike, "*s"]] = None,
+            n_iter: int | None = None) -> tuple[Float[Array, "*s"], Float[Array, "*s"]]:
     """Complete elliptic integrals (K(m), E(m)), parameter m in [0, 1) (scipy convention).
 
     kc: optional complementary modulus sqrt(1 - m), better computed from geometry (k' = d/s)
@@ -120,12 +125,12 @@ def ellipke(m, kc=None, n_iter: int | None = None):
     return k, k - m * g
 
 
-def ellipk(m, kc=None):
+def ellipk(m: Float[ArrayLike, "*s"], kc: Optional[Float[ArrayLike, "*s"]] = None) -> Float[Array, "*s"]:
     """K(m) (see ellipke)."""
     return ellipke(m, kc)[0]
 
 
-def ellipe(m, kc=None):
+def ellipe(m: Float[ArrayLike, "*s"], kc: Optional[Float[ArrayLike, "*s"]] = None) -> Float[Array, "*s"]:
     """E(m) (see ellipke)."""
     return ellipke(m, kc)[1]
 
@@ -175,7 +180,9 @@ def _lifted(r, a, u, v, form, kernel, length):
     return valid, d2, s2, m, kc, eu, ev
 
 
-def ring_potential(r, z, a, z0, *, form: str = "coulomb", kernel=None, length=0.0, n_iter=None):
+def ring_potential(r: Float[ArrayLike, "*s"], z: Float[ArrayLike, "*s"], a: Float[ArrayLike, "*s"],
+                   z0: Float[ArrayLike, "*s"], *, form: str = "coulomb", kernel: Optional[str] = None,
+                   length: Float[ArrayLike, "*s"] = 0.0, n_iter: Optional[int] = None) -> Float[Array, "*s"]:
     """phi at (r, z) of a unit ring at (a, z0), in units of 1/(4 pi eps0): (2/pi) K(m)/S  [1/m].
 
     Broadcasts. With ``form="coulomb"`` a point on the ring's own wire gives 0 (skipped pair).
@@ -187,7 +194,10 @@ def ring_potential(r, z, a, z0, *, form: str = "coulomb", kernel=None, length=0.
     return jnp.where(valid, (2.0 / math.pi) * k / jnp.sqrt(s2), 0.0)
 
 
-def ring_field(r, z, a, z0, *, form: str = "coulomb", kernel=None, length=0.0, n_iter=None):
+def ring_field(r: Float[ArrayLike, "*s"], z: Float[ArrayLike, "*s"], a: Float[ArrayLike, "*s"],
+               z0: Float[ArrayLike, "*s"], *, form: str = "coulomb", kernel: Optional[str] = None,
+               length: Float[ArrayLike, "*s"] = 0.0, n_iter: Optional[int] = None
+               ) -> tuple[Float[Array, "*s"], Float[Array, "*s"]]:
     """(E_r, E_z) at (r, z) of a unit ring at (a, z0), in units of 1/(4 pi eps0)  [1/m^2].
 
     Exactly -grad of ``ring_potential`` (lift derivatives included); E_r = 0 on the axis.

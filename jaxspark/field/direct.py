@@ -10,7 +10,7 @@ recomputed in the backward pass instead of stored for all N^2 pairs).
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +19,9 @@ from .._checks import concrete
 from .pair import PairModel, coulomb_constant, pair_field, pair_length, pair_potential
 from .pair import resolve_pair_model
 from ._inputs import METHODS, check_common, check_targets, masked, softening_lengths
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Bool, Float
 
 __all__ = [
     "electric_field",
@@ -99,18 +102,18 @@ _direct_core_jit = jax.jit(
 
 def direct_sum(
     model: PairModel,
-    targets,
-    sources,
-    charges,
-    length=0.0,
+    targets: Float[ArrayLike, "m d"],
+    sources: Float[ArrayLike, "n d"],
+    charges: Float[ArrayLike, " n"],
+    length: Float[ArrayLike, ""] = 0.0,
     *,
     kind: str = "field",
-    source_h=None,
-    target_h=None,
+    source_h: Optional[Float[ArrayLike, " n"]] = None,
+    target_h: Optional[Float[ArrayLike, " m"]] = None,
     exclude_self: bool = False,
     block: Optional[int] = None,
     checkpoint: bool = True,
-):
+) -> Float[Array, "m d"] | Float[Array, " m"]:
     """Blocked all-pairs sum (no validation; used by the public functions and by the tree).
 
     targets (M, d), sources (N, d), charges (N,) [C or C/m] (computed in the positions' float
@@ -171,17 +174,17 @@ def _resolve_method(method, n, geometry):
 # public API
 # ------------------------------------------------------------------------------------------------
 def electric_field(
-    positions,
-    charges,
+    positions: Float[ArrayLike, "n d"],
+    charges: Float[ArrayLike, " n"],
     *,
     geometry: str = "3d",
-    softening=0.0,
+    softening: Float[ArrayLike, ""] = 0.0,
     kernel: Optional[str] = None,
-    h=None,
+    h: Optional[Float[ArrayLike, ""] | Float[ArrayLike, " n"]] = None,
     method: str = "direct",
     theta: float = 0.5,
-    mask=None,
-):
+    mask: Optional[Bool[ArrayLike, " n"]] = None,
+) -> Float[Array, "n d"]:
     """Electric field at each particle from all the others, E (N, d) [V/m].
 
     positions (N, 3) m in "3d"; (N, 2) m in "2d" (line charges, ``charges`` in C/m) and in
@@ -216,17 +219,17 @@ def electric_field(
 
 
 def electric_potential(
-    positions,
-    charges,
+    positions: Float[ArrayLike, "n d"],
+    charges: Float[ArrayLike, " n"],
     *,
     geometry: str = "3d",
-    softening=0.0,
+    softening: Float[ArrayLike, ""] = 0.0,
     kernel: Optional[str] = None,
-    h=None,
+    h: Optional[Float[ArrayLike, ""] | Float[ArrayLike, " n"]] = None,
     method: str = "direct",
     theta: float = 0.5,
-    mask=None,
-):
+    mask: Optional[Bool[ArrayLike, " n"]] = None,
+) -> Float[Array, " n"]:
     """Potential at each particle from all the others, phi (N,) [V]; E = -grad phi.
 
     Same arguments as ``electric_field``. In 3d/2d the particle's own term is left out; in
@@ -254,17 +257,17 @@ def electric_potential(
 
 
 def field_at(
-    targets,
-    positions,
-    charges,
+    targets: Float[ArrayLike, "m d"],
+    positions: Float[ArrayLike, "n d"],
+    charges: Float[ArrayLike, " n"],
     *,
     geometry: str = "3d",
-    softening=0.0,
+    softening: Float[ArrayLike, ""] = 0.0,
     kernel: Optional[str] = None,
-    h=None,
-    mask=None,
-    target_h=None,
-):
+    h: Optional[Float[ArrayLike, ""] | Float[ArrayLike, " n"]] = None,
+    mask: Optional[Bool[ArrayLike, " n"]] = None,
+    target_h: Optional[Float[ArrayLike, " m"]] = None,
+) -> Float[Array, "m d"]:
     """Field at arbitrary target points (M, d) from all particles, (M, d) [V/m]; no self exclusion.
 
     Per-particle h: the pair uses the source's h_j (the exact field of the smeared charges), or
@@ -282,17 +285,17 @@ def field_at(
 
 
 def potential_at(
-    targets,
-    positions,
-    charges,
+    targets: Float[ArrayLike, "m d"],
+    positions: Float[ArrayLike, "n d"],
+    charges: Float[ArrayLike, " n"],
     *,
     geometry: str = "3d",
-    softening=0.0,
+    softening: Float[ArrayLike, ""] = 0.0,
     kernel: Optional[str] = None,
-    h=None,
-    mask=None,
-    target_h=None,
-):
+    h: Optional[Float[ArrayLike, ""] | Float[ArrayLike, " n"]] = None,
+    mask: Optional[Bool[ArrayLike, " n"]] = None,
+    target_h: Optional[Float[ArrayLike, " m"]] = None,
+) -> Float[Array, " m"]:
     """Potential at arbitrary target points (M,) [V] from all particles (see ``field_at``)."""
     check_common(positions, charges, geometry, softening, kernel, h, mask, "direct", 0.5)
     check_targets(targets, positions, geometry, target_h, h)

@@ -15,7 +15,7 @@ Both are pytrees (their numbers are leaves, differentiable; names are static) wi
 from __future__ import annotations
 
 from dataclasses import dataclass, field as dc_field
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +25,9 @@ from .._checks import check_positions as _check_positions
 from .._checks import concrete as _concrete
 from ..geometry import spatial_dim
 from .pair import PairModel, coulomb_constant, pair_field, pair_potential, resolve_pair_model
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Float
 
 __all__ = ["UniformField", "PointCharge", "uniform_field", "point_charge"]
 
@@ -46,13 +49,13 @@ class UniformField:
             raise ValueError(f"E0: in axisym the uniform field must be axial (E0 = (0, E_z)), got {v.tolist()}")
         return e0
 
-    def field(self, positions, geometry: str = "3d"):
+    def field(self, positions: Float[ArrayLike, "n d"], geometry: str = "3d") -> Float[Array, "n d"]:
         """E0 at every position, (N, d) V/m."""
         x = _check_positions(positions, geometry)
         e0 = self._vec(geometry, jnp.result_type(x, float))
         return jnp.broadcast_to(e0, x.shape)
 
-    def potential(self, positions, geometry: str = "3d"):
+    def potential(self, positions: Float[ArrayLike, "n d"], geometry: str = "3d") -> Float[Array, " n"]:
         """phi = -E0 . x [V]."""
         x = _check_positions(positions, geometry)
         e0 = self._vec(geometry, jnp.result_type(x, float))
@@ -87,7 +90,7 @@ class PointCharge:
         src = (0.0,) * (d - 1) + (z0,)
         return tgt, src
 
-    def field(self, positions, geometry: str = "3d"):
+    def field(self, positions: Float[ArrayLike, "n d"], geometry: str = "3d") -> Float[Array, "n d"]:
         """E (N, d) V/m of the tip charge at each position."""
         x = _check_positions(positions, geometry)
         x = x.astype(jnp.result_type(x, float))
@@ -96,7 +99,7 @@ class PointCharge:
         comps = pair_field(model, tgt, src, self._length(model))
         return coulomb_constant(geometry) * self.Q * jnp.stack(comps, axis=-1)
 
-    def potential(self, positions, geometry: str = "3d"):
+    def potential(self, positions: Float[ArrayLike, "n d"], geometry: str = "3d") -> Float[Array, " n"]:
         """phi (N,) V of the tip charge (2d: referenced to 1 m)."""
         x = _check_positions(positions, geometry)
         x = x.astype(jnp.result_type(x, float))
@@ -105,12 +108,13 @@ class PointCharge:
         return coulomb_constant(geometry) * self.Q * pair_potential(model, tgt, src, self._length(model))
 
 
-def uniform_field(E0) -> UniformField:
+def uniform_field(E0: Float[ArrayLike, " d"]) -> UniformField:
     """A uniform external field E0 (d,) V/m."""
     return UniformField(jnp.asarray(E0))
 
 
-def point_charge(Q, z0, softening=0.0, *, kernel: Optional[str] = None, h=None) -> PointCharge:
+def point_charge(Q: Float[ArrayLike, ""], z0: Float[ArrayLike, ""], softening: Float[ArrayLike, ""] = 0.0,
+                 *, kernel: Optional[str] = None, h: Optional[Float[ArrayLike, ""]] = None) -> PointCharge:
     """A point charge Q [C] at (0, 0, z0) (axisym: (0, z0); 2d: line charge Q C/m at (0, z0)).
 
     softening: the paper's alpha [m] (kernel None); kernel "plummer" | "cubic" | ... with h [m].

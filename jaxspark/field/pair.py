@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +39,9 @@ from ..geometry import check_geometry
 from ..kernels import SOFTENED_KERNELS, softened_charge
 from ..units import EPS0
 from . import axisym
+
+if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
+    from jaxtyping import Array, ArrayLike, Float
 
 __all__ = [
     "PairModel",
@@ -106,7 +109,7 @@ def resolve_pair_model(geometry: str, softening=0.0, kernel=None) -> PairModel:
     return PairModel(geometry, "kernel", kernel)
 
 
-def pair_length(h_i, h_j):
+def pair_length(h_i: Float[ArrayLike, "*s"], h_j: Float[ArrayLike, "*s"]) -> Float[Array, "*s"]:
     """Symmetrised pair smoothing length h_ij = (h_i + h_j)/2  [m]."""
     return 0.5 * (h_i + h_j)
 
@@ -116,7 +119,8 @@ def _safe_sqrt(x2):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x2, 1.0)), 0.0), pos
 
 
-def point_field_factor(model: PairModel, r2, length):
+def point_field_factor(model: PairModel, r2: Float[ArrayLike, "*s"],
+                       length: Float[ArrayLike, "*s"]) -> Float[Array, "*s"]:
     """g(r) with E = C Q g r_vec (3d: m^-3, 2d: m^-2), from r2 = |r_vec|^2; finite at r2 = 0."""
     form = model.form
     dim = 2 if model.geometry == "2d" else 3
@@ -141,7 +145,8 @@ def point_field_factor(model: PairModel, r2, length):
     return jnp.where(ok, 1.0 / jnp.where(ok, den, 1.0), 0.0)
 
 
-def point_potential_factor(model: PairModel, r2, length):
+def point_potential_factor(model: PairModel, r2: Float[ArrayLike, "*s"],
+                           length: Float[ArrayLike, "*s"]) -> Float[Array, "*s"]:
     """p(r) with phi = C Q p (3d: m^-1; 2d: dimensionless, 1 m reference); see module table."""
     form = model.form
     dim = 2 if model.geometry == "2d" else 3
@@ -167,7 +172,8 @@ def point_potential_factor(model: PairModel, r2, length):
     return jnp.where(ok, -0.5 * jnp.log(jnp.where(ok, x, 1.0)), 0.0)
 
 
-def pair_field(model: PairModel, target, source, length):
+def pair_field(model: PairModel, target: tuple[Float[ArrayLike, "*s"], ...], source: tuple[Float[ArrayLike, "*s"], ...],
+               length: Float[ArrayLike, "*s"]) -> tuple[Float[Array, "*s"], ...]:
     """Field components at ``target`` of a unit charge at ``source``, without the constant C.
 
     target, source: tuples of per-coordinate arrays ((x, y, z) in 3d, (x, y) in 2d, (r, z) in
@@ -186,7 +192,8 @@ def pair_field(model: PairModel, target, source, length):
     return tuple(g * c for c in dx)
 
 
-def pair_potential(model: PairModel, target, source, length):
+def pair_potential(model: PairModel, target: tuple[Float[ArrayLike, "*s"], ...], source: tuple[Float[ArrayLike, "*s"], ...],
+                   length: Float[ArrayLike, "*s"]) -> Float[Array, "*s"]:
     """Potential at ``target`` of a unit charge at ``source``, without the constant C."""
     if model.geometry == "axisym":
         r, z = target
