@@ -44,8 +44,9 @@ LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
      ("jaxspark.scenes", "jaxspark.scenes.*", "jaxspark.toml_scene")),
     ("output", "H5MD files and checkpoints, figures",
      ("jaxspark.io", "jaxspark.plot")),
-    ("drivers", "runs, ensembles, calibration",
-     ("jaxspark.run", "jaxspark.ensemble", "jaxspark.calibrate", "jaxspark.calibrate.*")),
+    ("drivers", "the scan engine, runs, ensembles, calibration",
+     ("jaxspark.scan", "jaxspark.run", "jaxspark.ensemble", "jaxspark.calibrate",
+      "jaxspark.calibrate.*")),
     ("interface", "the package's public names, the command line",
      ("jaxspark", "jaxspark.cli")),
 )

@@ -23,14 +23,7 @@ ALLOWED_EDGES = {
 }
 
 #: (importer, defining module, name) underscore names still imported across modules
-ALLOWED_PRIVATE = {
-    # removed by the public scan engine (calibrate/ subpackage): the scan body of jaxspark.run
-    ("jaxspark.calibrate", "jaxspark.run", "_accumulate"),
-    ("jaxspark.calibrate", "jaxspark.run", "_observe"),
-    ("jaxspark.calibrate", "jaxspark.run", "_reset_block"),
-    ("jaxspark.ensemble", "jaxspark.run", "_chunk_shape"),
-    ("jaxspark.ensemble", "jaxspark.run", "_scan_steps"),
-}
+ALLOWED_PRIVATE: set = set()
 
 
 def _where(imports, a, b):
@@ -61,6 +54,7 @@ def test_imports_go_down_the_layers():
                   f"({arch.layer_of(i.target)}), line {i.line}"
                   for i in arch.all_imports()
                   if (i.importer, i.via) not in ALLOWED_EDGES
+                  and arch.layer_of(i.importer) and arch.layer_of(i.target)
                   and order.index(arch.layer_of(i.importer)) < order.index(arch.layer_of(i.target))})
     assert not bad, "imports from a lower layer into a higher one:\n" + "\n".join(bad)
 
