@@ -27,15 +27,15 @@ OUTPUT = os.path.join(ROOT, "docs", "architecture.md")
 #: layer with a matching pattern (fnmatch on the dotted name).
 LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
     ("core", "units, geometry, kernels, the particle state, input checks",
-     ("jaxspark._version", "jaxspark.units", "jaxspark.geometry", "jaxspark.kernels",
+     ("jaxspark._version", "jaxspark._checks", "jaxspark.units", "jaxspark.geometry", "jaxspark.kernels",
       "jaxspark.validate", "jaxspark.observables", "jaxspark.state")),
     ("numerics", "SPH sums, neighbour lists, radial profiles, the electric field",
      ("jaxspark.sph", "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
       "jaxspark.field.*")),
     ("physics", "transport coefficients, chemistry",
      ("jaxspark.transport", "jaxspark.chemistry", "jaxspark.chemistry.*")),
-    ("scene", "what a run compiles: the Scene and its parts",
-     ("jaxspark.scene",)),
+    ("scene", "what a run compiles (Scene) and how it starts and ends (Setup, stop criteria)",
+     ("jaxspark.scene", "jaxspark.setup", "jaxspark.stop")),
     ("step", "one pure time step",
      ("jaxspark.step",)),
     ("diagnostics", "whole-system diagnostics of a state or of a run file",

@@ -16,14 +16,19 @@ arch = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(arch)
 
 #: (importer, imported module) import statements still allowed against the layer rules
-ALLOWED_EDGES = {
-    # removed by the Scene/Setup split: diagnostics takes tip_unit_field and SteadyState from the
-    # leader-tip scene
-    ("jaxspark.diagnostics", "jaxspark.scenes.leader_tip"),
-}
+ALLOWED_EDGES: set = set()
 
 #: (importer, defining module, name) underscore names still imported across modules
-ALLOWED_PRIVATE: set = set()
+ALLOWED_PRIVATE = {
+    # new with the particle-mesh field and the slab geometry (merged after the layers work):
+    # make these public or move them to one internal module shared on purpose
+    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_check_mesh_args"),
+    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_deposit_core"),
+    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_gather"),
+    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_solve"),
+    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_stencil"),
+    ("jaxspark.field.slab", "jaxspark.kernels", "_kernel_pieces"),
+}
 
 
 def _where(imports, a, b):

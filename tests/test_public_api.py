@@ -96,6 +96,6 @@ def test_shape_annotations_evaluate():
                     typing.get_type_hints(t, globalns=ns)
                     seen += 1
     assert seen > 80
-    hints = typing.get_type_hints(__import__("jaxspark").field.electric_field,
+    hints = typing.get_type_hints(importlib.import_module("jaxspark.field.direct").electric_field,
                                   globalns={**vars(importlib.import_module("jaxspark.field.direct")), **extra})
     assert "n d" in str(hints["positions"]) and "n d" in str(hints["return"])

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from . import axisym, external, pair  # noqa: F401
 from .axisym import ellipe, ellipk, ellipke, ring_field, ring_potential  # noqa: F401
+from .._checks import concrete
 from . import direct as _direct
 from . import mesh as _mesh_mod
 from .boundary import Boundary  # noqa: F401
@@ -71,7 +72,7 @@ def _mesh_kwargs(geometry, softening, kernel, h, mask, mesh_, h_max, boundary):
         raise ValueError(f"geometry: {geometry!r} differs from the Boundary's geometry {boundary.geometry!r}")
     if mesh_ is None:
         raise ValueError("mesh: method='mesh' needs mesh=(n0, n1) (cells along r / x, intervals along z / y)")
-    sv = _direct._concrete(softening)
+    sv = concrete(softening)
     if sv is None or float(sv) != 0.0:
         raise ValueError(f"softening: method='mesh' smooths with kernel= and h=, softening must be 0; got {softening!r}")
     return dict(boundary=boundary, mesh=mesh_, kernel=kernel, h=h, h_max=h_max, mask=mask)
