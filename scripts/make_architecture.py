@@ -30,7 +30,7 @@ LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
      ("jaxspark._version", "jaxspark._checks", "jaxspark.units", "jaxspark.geometry", "jaxspark.kernels",
       "jaxspark.validate", "jaxspark.observables", "jaxspark.state")),
     ("numerics", "SPH sums, neighbour lists, radial profiles, the electric field",
-     ("jaxspark.sph", "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
+     ("jaxspark.sph", "jaxspark.sph_engine", "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
       "jaxspark.field.*")),
     ("physics", "transport coefficients, chemistry",
      ("jaxspark.transport", "jaxspark.chemistry", "jaxspark.chemistry.*")),
