@@ -174,7 +174,7 @@ import numpy as _np
 from numpy.polynomial import Polynomial as _Poly
 
 
-def _kernel_pieces(name: str, dim: int):
+def kernel_pieces(name: str, dim: int):
     """Breakpoints (0, b1, ..., support) and the polynomial f(q) on each piece."""
     q = _Poly([0.0, 1.0])
     one = _Poly([1.0])
@@ -344,7 +344,7 @@ def softened_charge(kernel, dim: int = 3) -> SoftenedCharge:
     if key in _SOFTENED_CACHE:
         return _SOFTENED_CACHE[key]
     k = KERNELS[name]
-    breaks, fs = _kernel_pieces(name, dim)
+    breaks, fs = kernel_pieces(name, dim)
     sd = k._sigma(dim) * (4.0 * math.pi if dim == 3 else 2.0 * math.pi)
     qv = _Poly([0.0, 1.0])
     mass_polys, m_lo = [], 0.0

@@ -85,15 +85,15 @@ def run(n, mesh, repeats, dtype_name, h_over):
     pos_j, q_j = jnp.asarray(pos, dtype), jnp.asarray(q, dtype)
     hh = jnp.asarray(h, dtype)
     kw = dict(boundary=b, mesh=tuple(mesh), kernel="cubic", h=h)
-    _, kname, widths = fm._check_mesh_args(pos, q, b, tuple(mesh), "cubic", h, None, None)
+    _, kname, widths = fm.check_mesh_args(pos, q, b, tuple(mesh), "cubic", h, None, None)
 
-    dep = jax.jit(lambda p, c: fm._deposit_core(p, c, hh, layout, widths, kname))
+    dep = jax.jit(lambda p, c: fm.deposit_values(p, c, hh, layout, widths, kname))
     rho = dep(pos_j, q_j)
-    solve = jax.jit(lambda r: fm._solve(r / 8.854e-12, 0.0, layout))
+    solve = jax.jit(lambda r: fm.solve_modes(r / 8.854e-12, 0.0, layout))
     phi = solve(rho)
 
     def interp(p, ph):  # the pipeline's interpolation: stencil, -grad phi, one gather of (phi, E0, E1)
-        flat, w, wr, _, e0s, e1s, _, _ = fm._stencil(p, layout, widths, hh, kname, False)
+        flat, w, wr, _, e0s, e1s, _, _ = fm.stencil_weights(p, layout, widths, hh, kname, False)
         e0, e1 = fm._gradient(ph, layout)
         v = jnp.stack([e0.reshape(-1), e1.reshape(-1)], axis=1)[flat]
         return jnp.stack([jnp.sum(wr * e0s * v[..., 0], 1), jnp.sum(w * e1s * v[..., 1], 1)], 1)

@@ -19,16 +19,7 @@ _spec.loader.exec_module(arch)
 ALLOWED_EDGES: set = set()
 
 #: (importer, defining module, name) underscore names still imported across modules
-ALLOWED_PRIVATE = {
-    # new with the particle-mesh field and the slab geometry (merged after the layers work):
-    # make these public or move them to one internal module shared on purpose
-    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_check_mesh_args"),
-    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_deposit_core"),
-    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_gather"),
-    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_solve"),
-    ("jaxspark.field.photoionisation", "jaxspark.field.mesh", "_stencil"),
-    ("jaxspark.field.slab", "jaxspark.kernels", "_kernel_pieces"),
-}
+ALLOWED_PRIVATE: set = set()
 
 
 def _where(imports, a, b):

@@ -167,7 +167,7 @@ def _tridiagonal(layout: MeshLayout):
     return lower, diag, upper, c_lo, c_hi
 
 
-def _solve(f, lam2, layout: MeshLayout):
+def solve_modes(f, lam2, layout: MeshLayout):
     """phi (n0, n1 + 1) with (L - lam2) phi = -f on the interior, walls at their potentials."""
     n0, n1 = layout.mesh
     d1 = layout.spacing[1]
@@ -295,7 +295,7 @@ def ring_kernel(kernel, r, dz, a, h, n_quad: int = RING_QUADRATURE):
     return kk * scale, kc * scale
 
 
-def _stencil(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
+def stencil_weights(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
     """Per point: flat indices (M, w0 w1), weights (M, w0 w1) summing to 1, the E0 weights (the
     ring's E_r average in axisym, else the same weights), and the mirror sign arrays (charge,
     E0, E1, phi sign, phi offset), each (M, w0 w1)."""
@@ -356,10 +356,10 @@ def _stencil(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
     return flat, w.reshape(shape), wr.reshape(shape), qsign, e0sign, e1sign, psign, poff
 
 
-def _deposit_core(points, values, h, layout, widths, kernel, stencil=None):
+def deposit_values(points, values, h, layout, widths, kernel, stencil=None):
     """Mesh density (n0, n1 + 1): values (M,) spread with the kernel weights, per unit volume
-    (2 pi r d0 d1 in axisym, d0 d1 in 2d). ``stencil``: a precomputed ``_stencil`` of points."""
-    st = _stencil(points, layout, widths, h, kernel, bilinear=False) if stencil is None else stencil
+    (2 pi r d0 d1 in axisym, d0 d1 in 2d). ``stencil``: a precomputed ``stencil_weights`` of points."""
+    st = stencil_weights(points, layout, widths, h, kernel, bilinear=False) if stencil is None else stencil
     flat, w, _, qs = st[:4]
     n = layout.shape[0] * layout.shape[1]
     amt = (values[:, None] * w * qs).reshape(-1)
@@ -370,7 +370,8 @@ def _deposit_core(points, values, h, layout, widths, kernel, stencil=None):
     return cells / jnp.asarray(vol, cells.dtype)[:, None]
 
 
-def _gather(values_flat, flat, w, sign, offset=None):
+def gather_weighted(values_flat, flat, w, sign, offset=None):
+    """Stencil sums (M,): sum_s w_ms sign_ms (values_flat[flat_ms] + offset_ms) (mesh -> points)."""
     v = values_flat[flat] * sign
     if offset is not None:
         v = v + offset
@@ -385,10 +386,10 @@ def _pipeline(positions, charges, h, targets, target_h, *, layout, kernel, width
     """(phi (M,), E (M, 2)) at the targets: both from one compiled pipeline (one compile per
     mesh and stencil, whichever the caller needs). same: the targets are the particles (one
     stencil for deposit and interpolation)."""
-    sp = _stencil(positions, layout, widths, h, kernel, bilinear=False)
-    rho = _deposit_core(positions, charges, h, layout, widths, kernel, stencil=sp)
-    phi = _solve(rho / EPS0, 0.0, layout)
-    st = sp if same else _stencil(targets, layout, twidths, target_h, kernel, bilinear)
+    sp = stencil_weights(positions, layout, widths, h, kernel, bilinear=False)
+    rho = deposit_values(positions, charges, h, layout, widths, kernel, stencil=sp)
+    phi = solve_modes(rho / EPS0, 0.0, layout)
+    st = sp if same else stencil_weights(targets, layout, twidths, target_h, kernel, bilinear)
     flat, w, wr, _, e0s, e1s, ps, po = st
     e0, e1 = _gradient(phi, layout)
     table = jnp.stack([phi.reshape(-1), e0.reshape(-1), e1.reshape(-1)], axis=1)
@@ -413,7 +414,7 @@ def _concrete(x):
         return None
 
 
-def _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask, name="positions"):
+def check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask, name="positions"):
     """Validate and return (layout, kernel name, stencil widths)."""
     check_solver_support(boundary)
     geometry = boundary.geometry
@@ -484,7 +485,7 @@ def electric_field(positions, charges, *, boundary: Boundary, mesh, kernel: str 
     mask (N,) bool: dead particles carry no charge. Works under jit / vmap / grad.
     """
     _check_geometry_arg(geometry, boundary)
-    layout, kname, widths = _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
     dt = _dtype(positions)
     pos = jnp.asarray(positions, dt)
     hh = jnp.asarray(h, dt)
@@ -497,7 +498,7 @@ def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: 
     """Potential at each particle (N,) [V]: the kernel-weighted mesh potential (own charge and
     electrodes included; see ``electric_field``)."""
     _check_geometry_arg(geometry, boundary)
-    layout, kname, widths = _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
     dt = _dtype(positions)
     pos = jnp.asarray(positions, dt)
     hh = jnp.asarray(h, dt)
@@ -531,7 +532,7 @@ def field_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: s
     """Field (M, 2) [V/m] at target points inside the box: bilinear interpolation of the mesh
     field, or the kernel-weighted sum with smoothing length ``target_h`` (as at particles)."""
     _check_geometry_arg(geometry, boundary)
-    layout, kname, widths = _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
     t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
     dt = _dtype(positions)
     return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(_masked(charges, mask), dt), jnp.asarray(h, dt), t,
@@ -542,7 +543,7 @@ def potential_at(targets, positions, charges, *, boundary: Boundary, mesh, kerne
                  target_h=None, h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
     """Potential (M,) [V] at target points (see ``field_at``)."""
     _check_geometry_arg(geometry, boundary)
-    layout, kname, widths = _check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
     t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
     dt = _dtype(positions)
     return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(_masked(charges, mask), dt), jnp.asarray(h, dt), t,
@@ -559,12 +560,12 @@ def deposit(positions, values, *, boundary: Boundary, mesh, kernel: str = "cubic
             h_max: Optional[float] = None):
     """Density on the mesh (n0, n1 + 1) [values / m^3 in axisym (values per ring), / m^2 in 2d]:
     each particle's value spread with its kernel weights (see the module docstring)."""
-    layout, kname, widths = _check_mesh_args(positions, values, boundary, mesh, kernel, h, h_max, None)
+    layout, kname, widths = check_mesh_args(positions, values, boundary, mesh, kernel, h, h_max, None)
     dt = _dtype(positions)
     return _deposit_jit(jnp.asarray(positions, dt), jnp.asarray(values, dt), jnp.asarray(h, dt), layout, widths, kname)
 
 
-_deposit_jit = jax.jit(_deposit_core, static_argnums=(3, 4, 5))
+_deposit_jit = jax.jit(deposit_values, static_argnums=(3, 4, 5))
 
 
 def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
@@ -588,7 +589,7 @@ def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
     return _solve_jit(src, lam * lam, layout)
 
 
-_solve_jit = jax.jit(_solve, static_argnums=(2,))
+_solve_jit = jax.jit(solve_modes, static_argnums=(2,))
 
 
 def poisson_solve(rho, *, boundary: Boundary, mesh):
@@ -617,8 +618,8 @@ def interpolate(values, points, *, boundary: Boundary, mesh, kind: str = "scalar
         hv = _concrete(h)
         hm = float(np.max(hv)) if hv is not None else float(h_max)
         widths, bil, hh = stencil_width(layout, get_kernel(kernel).support * hm), False, jnp.asarray(h, pts.dtype)
-    flat, w, _, qs, _, _, ps, po = _stencil(pts, layout, widths, hh, kernel, bil)
+    flat, w, _, qs, _, _, ps, po = stencil_weights(pts, layout, widths, hh, kernel, bil)
     v = jnp.asarray(values).reshape(-1)
     if kind == "potential":
-        return _gather(v, flat, w, ps, po)
-    return _gather(v, flat, w, jnp.abs(qs))
+        return gather_weighted(v, flat, w, ps, po)
+    return gather_weighted(v, flat, w, jnp.abs(qs))

@@ -56,7 +56,7 @@ def photoionisation_source(positions, ionisations, *, boundary: Boundary, mesh, 
     jit / grad go through (pressure is static).
     """
     hb = boundary.homogeneous()
-    layout, kname, widths = _mesh._check_mesh_args(positions, ionisations, hb, mesh, kernel, h, h_max, None)
+    layout, kname, widths = _mesh.check_mesh_args(positions, ionisations, hb, mesh, kernel, h, h_max, None)
     a, lam = coefficients_si(pressure, o2_fraction)
     scale = efficiency * quench_pressure / (float(pressure) + quench_pressure)
     dt = jnp.result_type(positions, float)
@@ -64,16 +64,16 @@ def photoionisation_source(positions, ionisations, *, boundary: Boundary, mesh, 
     hh = jnp.asarray(h, dt)
     s_mesh = _photo_core(pos, jnp.asarray(ionisations, dt), hh, layout, widths, kname,
                          tuple(float(x) for x in a * scale), tuple(float(x) for x in lam))
-    flat, w, _, _, _, _, ps, po = _mesh._stencil(pos, layout, widths, hh, kname, False)
-    at = _mesh._gather(s_mesh.reshape(-1), flat, w, ps, po)
+    flat, w, _, _, _, _, ps, po = _mesh.stencil_weights(pos, layout, widths, hh, kname, False)
+    at = _mesh.gather_weighted(s_mesh.reshape(-1), flat, w, ps, po)
     return (at, s_mesh) if return_mesh else at
 
 
 def _photo_core_impl(pos, ion, h, layout, widths, kname, coefs, lams):
-    si = _mesh._deposit_core(pos, ion, h, layout, widths, kname)
+    si = _mesh.deposit_values(pos, ion, h, layout, widths, kname)
     out = jnp.zeros_like(si)
     for c, lam in zip(coefs, lams):
-        out = out + _mesh._solve(c * si, lam * lam, layout)
+        out = out + _mesh.solve_modes(c * si, lam * lam, layout)
     return out
 
 

@@ -28,10 +28,10 @@ __all__ = ["slab_field", "slab_field_at", "slab_potential", "sheet_profile"]
 @functools.lru_cache(maxsize=16)
 def _sheet_pieces(kernel: str):
     """(breaks, coefficient tuples) of M(q) = 2 sigma_1 int_0^q f on each kernel piece."""
-    from ..kernels import _kernel_pieces, get_kernel
+    from ..kernels import kernel_pieces, get_kernel
 
     k = get_kernel(kernel)
-    breaks, fs = _kernel_pieces(k.name, 1)
+    breaks, fs = kernel_pieces(k.name, 1)
     s1 = k._sigma(1)
     out, m_lo = [], 0.0
     for i, f in enumerate(fs):
