@@ -93,7 +93,7 @@ class Transport:
         ``"immobile"``: v = 0.
     mobility: |mu| in m^2/(V s) (a number), or a model name: ``"morrow_lowke"`` (electron drift
         W_e(E/N) of Morrow & Lowke 1997, ion mobilities of the same paper by the species' sign;
-        via jaxspark.chemistry.air) or ``"air_analytic"`` (mu_e = 2.3987 E^-0.26, air.md sec. 2).
+        via jaxspark.chemistry.air) or ``"air_analytic"`` (mu_e = 2.3987 E^-0.26, docs/physics/air.md sec. 2).
         Required for drift; for momentum it fixes nu = |z| e / (m mu) if ``collision_frequency``
         is not given.
     diffusion: D in m^2/s (a number, 0 = off) or a model name as for mobility (electrons).

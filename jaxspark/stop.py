@@ -5,7 +5,7 @@ observables) -> reason or None`` is a fresh host callable for one run: ``jaxspar
 calls it after each chunk with that chunk's observables and ends the run with the returned
 reason string (None: go on). :func:`any_of` combines several (the first reason wins).
 
-:class:`SteadyState` is the paper's steady state (PAPER.md 3.2): over a trailing window
+:class:`SteadyState` is the paper's steady state (docs/paper.md 3.2): over a trailing window
 (a) the field power and the collisional loss agree within ``power_rtol`` and (b) the whole-system
 mean particle speed changes by less than ``velocity_rtol``; :func:`steady_state_reached`
 evaluates it on observables series (jnp, or numpy with ``xp=numpy``), :func:`steady_state_stop`

@@ -112,7 +112,7 @@ def figure(results: dict, path: str) -> None:
 
 PAPER = {"total_power_erg_s": 2.7e12, "centre_power_density_erg_s_cm3": 7.9e12,
          "max_speed_cm_s": 4.6e8, "steps_per_particle": 160,
-         "source": "PAPER.md section 3.3 (n = 46, t = 1.25e-7 s)"}
+         "source": "docs/paper.md section 3.3 (n = 46, t = 1.25e-7 s)"}
 
 
 def _write(path: str, out: dict) -> None:

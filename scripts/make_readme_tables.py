@@ -579,7 +579,7 @@ def measure_validation() -> dict:
     sc = scenes.get("gaussian-drift", n_per_axis=41)
     res = jaxspark.simulate(sc)
     got, want = measure(sc, res.state), sc.analytic(float(res.state.time))
-    add("Gaussian cloud drift + diffusion, 2d 41x41: variance (relative)", "sigma0^2 + 2 D t (air.md 4.1)",
+    add("Gaussian cloud drift + diffusion, 2d 41x41: variance (relative)", "sigma0^2 + 2 D t (docs/physics/air.md 4.1)",
         0.02, abs(float(np.asarray(got["variance"]).max() / np.asarray(want["variance"]).max()) - 1),
         "tests/test_step_validation.py::test_gaussian_drift_diffusion_2d")
     sc = scenes.get("dielectric-relaxation", radius_cells=5.0)
@@ -587,12 +587,12 @@ def measure_validation() -> dict:
     rho0 = measure(sc, sc.initial_state())["rho"]
     res = jaxspark.simulate(sc, t_end=tau)
     rate = math.log(rho0 / measure(sc, res.state)["rho"]) / float(res.state.time)
-    add("dielectric relaxation: decay rate x tau", "1 (tau = eps0 / sigma, air.md 4.5)", 0.01,
+    add("dielectric relaxation: decay rate x tau", "1 (tau = eps0 / sigma, docs/physics/air.md 4.5)", 0.01,
         abs(rate * tau - 1), "tests/test_step_validation.py::test_dielectric_relaxation_rate_with_limiter")
     sc = scenes.get("avalanche", n_per_axis=8)
     res = jaxspark.simulate(sc)
     got, want = measure(sc, res.state)["totals"], sc.analytic(float(res.state.time))["totals"]
-    add("avalanche at 50 kV/cm (Morrow–Lowke): species totals", "N0 exp(nu_eff t) and ion integrals (air.md 4.2)",
+    add("avalanche at 50 kV/cm (Morrow–Lowke): species totals", "N0 exp(nu_eff t) and ion integrals (docs/physics/air.md 4.2)",
         1e-9, float(np.max(np.abs(np.asarray(got) / np.asarray(want) - 1))),
         "tests/test_step_validation.py::test_avalanche_morrow_lowke_exact_growth_and_charge")
 

@@ -33,7 +33,7 @@ def _avalanche():
 
 
 def _analytic_totals(scene, times, k_ion, k_att):
-    """Totals of the avalanche with the rates scaled (air.md 4.2, no space charge):
+    """Totals of the avalanche with the rates scaled (docs/physics/air.md 4.2, no space charge):
     N_e = N_e0 e^{nu t}, N_+ = N_+0 + k_i nu_i N_e0 (e^{nu t} - 1)/nu, same for N_- with
     k_a nu_a, nu = k_i nu_i - k_a nu_a (Morrow-Lowke frequencies at 50 kV/cm)."""
     nu_i, nu_a = scene.reference.frequencies()

@@ -1,4 +1,4 @@
-"""Dry-air coefficients against the check values of reference/air.md (derived from the fits)."""
+"""Dry-air coefficients against the check values of docs/physics/air.md (derived from the fits)."""
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +10,7 @@ from jaxspark.chemistry import air
 N_CM3 = 2.5e19
 N_SI = N_CM3 * 1e6
 
-# E (kV/cm): |W_e| (cm/s), D_e (cm^2/s), alpha, eta2, eta3 (1/cm)  -- air.md section 1
+# E (kV/cm): |W_e| (cm/s), D_e (cm^2/s), alpha, eta2, eta3 (1/cm)  -- docs/physics/air.md section 1
 CHECK = [
     (5, 3.360e6, 729.4, 1.19e-9, 0.0, 3.088),
     (10, 5.420e6, 855.8, 1.40e-3, 0.0, 1.276),
@@ -63,7 +63,7 @@ def test_eta2_continuous_at_branch_point():
 
 
 def test_frequencies_and_times():
-    """air.md section 4: nu_eff(50 kV/cm) = 2.680e9 1/s (x14.58 in 1 ns), tau_a(5 kV/cm) =
+    """docs/physics/air.md section 4: nu_eff(50 kV/cm) = 2.680e9 1/s (x14.58 in 1 ns), tau_a(5 kV/cm) =
     96.4 ns, tau_a(20 kV/cm) = 19.2 ns, Raether-Meek ~0.15-0.16 cm at 50 kV/cm."""
     c = air.morrow_lowke(50e5, N_SI)
     assert float(c.effective_ionization_frequency) == pytest.approx(2.680e9, rel=1e-3)
@@ -97,7 +97,7 @@ def test_similarity_in_e_over_n():
 
 
 def test_analytic_model_check_values():
-    """air.md section 2: at 5 MV/m mu = 0.04348, v = 2.174e5, D = 0.1299, alpha - eta =
+    """docs/physics/air.md section 2: at 5 MV/m mu = 0.04348, v = 2.174e5, D = 0.1299, alpha - eta =
     1.960e4 1/m; alpha = eta at 2.372 MV/m (rtol 1e-3)."""
     c = air.analytic_air(5e6)
     assert float(c.mobility) == pytest.approx(0.04348, rel=1e-3)

@@ -36,14 +36,14 @@ def _build_batch():
         rows.append((np.asarray(n0, float), float(E), float(dt), np.asarray(logm, float)))
 
     only = lambda *keep: np.array([0.0 if nm in keep else OFF for nm in NAMES])  # noqa: E731
-    # pure attachment (air.md 4.3): 5 and 20 kV/cm, n_e small so nothing else matters
+    # pure attachment (docs/physics/air.md 4.3): 5 and 20 kV/cm, n_e small so nothing else matters
     for ekv in (5.0, 20.0):
         for dt in (1e-9, 1e-8, 5e-8):
             add("attach", [1e14, 1e14, 0.0], ekv * 1e5, dt, only("attachment2", "attachment3"))
-    # pure recombination n_e = n_+ (air.md 4.4): n0 = 1e14 cm^-3 = 1e20 m^-3, halves in 50 ns
+    # pure recombination n_e = n_+ (docs/physics/air.md 4.4): n0 = 1e14 cm^-3 = 1e20 m^-3, halves in 50 ns
     for dt in (1e-9, 1e-8, 5e-8):
         add("recomb", [1e20, 1e20, 0.0], 0.0, dt, only("recombination_ei"))
-    # avalanche at fixed field (air.md 4.2): 50 kV/cm, x14.58 in 1 ns
+    # avalanche at fixed field (docs/physics/air.md 4.2): 50 kV/cm, x14.58 in 1 ns
     for dt in (1e-10, 5e-10, 1e-9):
         add("aval", [1e14, 1e14, 0.0], 50e5, dt, only("ionization", "attachment2", "attachment3"))
     # stiff limits for the stability tests: rate * dt = 1e3

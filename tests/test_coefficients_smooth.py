@@ -17,7 +17,7 @@ from jaxspark.chemistry.mechanisms import AIR_TABLE_AFIVO, DATA_DIR
 
 N0 = air.N0_MORROW_LOWKE
 TOWNSEND = 1e-21
-# published branch switches (Td), from the Morrow–Lowke appendix (air.md section 1)
+# published branch switches (Td), from the Morrow–Lowke appendix (docs/physics/air.md section 1)
 ETA2_ZERO = 2.893e-19 / 6.089e-4 * 1e17  # Td, zero of the low eta2 branch (47.512 Td)
 SWITCHES = [2.6, 10.0, ETA2_ZERO, 50.0, 105.0, 150.0, 200.0]
 ML_FIELDS = ["drift_velocity", "diffusion", "alpha", "eta2", "eta3", "eta", "mobility_electron",

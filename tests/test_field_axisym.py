@@ -50,7 +50,7 @@ def test_ellipke_derivatives_and_float32():
 
 
 def test_ring_gaussian_units_reference_value():
-    """air.md 4.6: a = 1, Q = 1 (Gaussian units, phi = Q K(m)(2/pi)/s) at (r, z) = (0.5, 0.3):
+    """docs/physics/air.md 4.6: a = 1, Q = 1 (Gaussian units, phi = Q K(m)(2/pi)/s) at (r, z) = (0.5, 0.3):
     phi = 1.000364517 (9 digits)."""
     phi = axisym.ring_potential(0.5, 0.3, 1.0, 0.0)  # in units of Q/(4 pi eps0) = Gaussian
     assert abs(float(phi) - 1.000364517) < 1e-9

@@ -43,7 +43,7 @@ def test_tip_and_ionisation_radius_match_the_formulas(zone):
     # E_k is where alpha = eta (Morrow-Lowke at 1 atm, 300 K): |alpha - eta| / alpha < 1e-6
     c = morrow_lowke(jnp.float64(zone.breakdown), lt.TipPhysics().gas_density)
     assert abs(float(c.alpha - c.eta)) < 1e-6 * float(c.alpha)
-    # air.md 4.8: Q = 1 uC and E_k = 2.69 MV/m give r_i = 5.8 cm (to the quoted 2 digits)
+    # docs/physics/air.md 4.8: Q = 1 uC and E_k = 2.69 MV/m give r_i = 5.8 cm (to the quoted 2 digits)
     assert float(lt.ionisation_radius(1e-6, 2.69e6)) == pytest.approx(0.058, abs=5e-4)
     # same root as the chemistry module's breakdown_field at the ML reference density (1e-9)
     from jaxspark.chemistry.air import breakdown_field as chem_bf

@@ -1,4 +1,4 @@
-"""The registered validation scenes against their analytic answers (air.md section 4).
+"""The registered validation scenes against their analytic answers (docs/physics/air.md section 4).
 
 Default sizes are small (tests must stay fast on 2 shared cores); the @slow tests run the
 sizes the issue asks for (>= 1e4 particles for the Gaussian) and print their numbers.
@@ -27,7 +27,7 @@ def _check_gaussian(sc, var_tol):
     got = measure(sc, res.state)
     want = sc.analytic(float(res.state.time))
     drift = np.max(np.abs(want["centroid"]))
-    # centroid: relative to the drift distance v t (air.md 4.1: rel 1e-3)
+    # centroid: relative to the drift distance v t (docs/physics/air.md 4.1: rel 1e-3)
     assert np.max(np.abs(got["centroid"] - want["centroid"])) <= 1e-3 * drift
     np.testing.assert_allclose(got["variance"], want["variance"], rtol=var_tol)
     # without chemistry the total count and charge are conserved to round-off at every
@@ -97,7 +97,7 @@ def test_gaussian_drift_convergence_with_particle_number():
 
 
 def test_dielectric_relaxation_rate_with_limiter():
-    """Decay rate of the net charge within 1 % of 1/tau (air.md 4.5: tau = 12.6 ps), the
+    """Decay rate of the net charge within 1 % of 1/tau (docs/physics/air.md 4.5: tau = 12.6 ps), the
     time step set by the dielectric limiter (safety 0.1, midpoint transport)."""
     sc = scenes.get("dielectric-relaxation", radius_cells=5.0)
     tau = sc.analytic(0.0)["tau"]
@@ -149,7 +149,7 @@ def test_dielectric_relaxation_stability_at_dt_above_tau():
 
 
 def test_avalanche_morrow_lowke_exact_growth_and_charge():
-    """Uniform 50 kV/cm: N_e = N0 exp(nu_eff t), nu_eff = 2.680e9 1/s (air.md 4.2), ions
+    """Uniform 50 kV/cm: N_e = N0 exp(nu_eff t), nu_eff = 2.680e9 1/s (docs/physics/air.md 4.2), ions
     N_+ and N_- from the ionisation / attachment integrals; conservative coupling: totals to
     1e-9 and net charge to 1e-12 relative to the largest species charge."""
     sc = scenes.get("avalanche", n_per_axis=8)
@@ -162,7 +162,7 @@ def test_avalanche_morrow_lowke_exact_growth_and_charge():
     np.testing.assert_allclose(got, want["totals"], rtol=1e-9)
     assert math.exp(want["nu_eff"] * 1e-9) == pytest.approx(14.58, rel=2e-3)
     # the growth against the literature's tabulated coefficients at 50 kV/cm, N = 2.5e19 cm^-3
-    # (Morrow & Lowke 1997 as tabulated in air.md: |W_e| = 2.190e7 cm/s, alpha = 133.4,
+    # (Morrow & Lowke 1997 as tabulated in docs/physics/air.md: |W_e| = 2.190e7 cm/s, alpha = 133.4,
     # eta2 = 10.86, eta3 = 0.164 1/cm; 4 digits: rtol 2e-3 on exp(2.68)):
     # N_e = N_e0 e^(nu t), N_+ = N_+0 + nu_i N_e0 (e^(nu t) - 1)/nu, N_- likewise with nu_a
     w, a, e2, e3 = 2.190e7, 133.4, 10.86, 0.164

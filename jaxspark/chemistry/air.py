@@ -267,7 +267,7 @@ def ml_drift_m_per_ns(td):
     return 1e-11 * _ml_drift_cm_s(td)
 
 
-# --- analytic model (air.md section 2) -----------------------------------------------------
+# --- analytic model (docs/physics/air.md section 2) -----------------------------------------------------
 class AnalyticAirCoefficients(NamedTuple):
     """Analytic-model coefficients (SI): mobility m^2/(V s), drift_velocity m/s, diffusion
     m^2/s, alpha and eta 1/m, reduced_field Td."""

@@ -7,7 +7,7 @@
       recombination_ei  e + M+ ->         2e-7 cm^3/s            (Morrow & Lowke 1997)
       recombination_ii  M+ + M- ->        2e-7 cm^3/s            (Morrow & Lowke 1997)
       detachment     M- + M -> e + M      1.24e-17 exp(-(179/(8.8 + E/N[Td]))^2) m^3/s * N
-                                          (O2- + M; Pancheshnyi 2013, as in air.md section 3)
+                                          (O2- + M; Pancheshnyi 2013, as in docs/physics/air.md section 3)
 - ``air_analytic``: e, M+, M- with ionisation alpha mu E and attachment eta mu E of the analytic
   model (Bagheri et al. 2018); ions immobile, no recombination or detachment.
 - ``air_tabulated``: air_morrow_lowke with ionisation and (total) attachment read from a table

@@ -69,8 +69,8 @@ __all__ = [
 DOMAIN = ((0.0, 0.2), (-0.1, 0.1))  # m: r in [0, 20 cm] (axis = left edge), z in [-10, 10] cm
 TIP_POSITION = (0.0, 0.0)  # (r, z) m: on the axis at mid-height
 SAMPLE_RADIUS = 0.1  # m: particles are placed inside the ball of this radius about the tip
-T_END = 1.25e-7  # s (PAPER.md 3.3)
-N_DEFAULT = 46  # model particles (PAPER.md 3.3, Fig. 3)
+T_END = 1.25e-7  # s (docs/paper.md 3.3)
+N_DEFAULT = 46  # model particles (docs/paper.md 3.3, Fig. 3)
 
 # positive-ion mobility of Morrow & Lowke (1997): 2.34 cm^2/(V s) at N0 = 2.5e25 m^-3
 _MU_POS_N0 = 2.34e-4  # m^2/(V s)
@@ -96,7 +96,7 @@ def tip_from_potential(potential: float, max_field: float) -> tuple[float, float
 
 def ionisation_radius(charge, breakdown):
     """r_i = sqrt(|Q| / (4 pi eps0 E_k)) [m]: where the bare point charge's field equals E_k
-    (air.md 4.8)."""
+    (docs/physics/air.md 4.8)."""
     return np.sqrt(np.abs(charge) / (4.0 * np.pi * units.EPS0 * breakdown))
 
 
@@ -167,7 +167,7 @@ class TipPhysics:
             if not (float(v) > 0) or not math.isfinite(float(v)):
                 raise _err(name, v, "a finite number > 0")
         if not (1.0 <= self.raether_meek <= 40.0):
-            raise _err("raether_meek", self.raether_meek, "K_RM in [1, 40] (air.md 4.7: 18-20)")
+            raise _err("raether_meek", self.raether_meek, "K_RM in [1, 40] (docs/physics/air.md 4.7: 18-20)")
         a, _ = tip_from_potential(self.tip_potential, self.tip_max_field)
         if not self.outer_radius > 2.0 * a:
             raise _err("outer_radius", self.outer_radius, f"> 2 x the tip radius a = {a!r} m")

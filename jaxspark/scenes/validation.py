@@ -7,7 +7,7 @@ check runs::
     res = jaxspark.simulate(scene)
     got, want = measure(scene, res.state), scene.analytic(float(res.state.time))
 
-Sources of the reference numbers: ../reference/air.md section 4 (Morrow & Lowke 1997 at
+Sources of the reference numbers: docs/physics/air.md section 4 (Morrow & Lowke 1997 at
 50 kV/cm: v = 2.19e5 m/s, D = 0.1651 m^2/s; dielectric relaxation tau = eps0 / (e n mu) with
 n = 1e20 m^-3, mu = 0.0438 m^2/(V s): 12.6 ps; avalanche growth exp((alpha - eta) |W_e| t)).
 """
@@ -30,8 +30,8 @@ __all__ = [
     "interior_charge_density", "gaussian_drift", "dielectric_relaxation", "avalanche",
 ]
 
-ML_50KV_SPEED = 2.19e5  # m/s, Morrow-Lowke |W_e| at 50 kV/cm, N = 2.5e25 m^-3 (air.md 4.1)
-ML_50KV_DIFFUSION = 0.1651  # m^2/s (air.md 4.1)
+ML_50KV_SPEED = 2.19e5  # m/s, Morrow-Lowke |W_e| at 50 kV/cm, N = 2.5e25 m^-3 (docs/physics/air.md 4.1)
+ML_50KV_DIFFUSION = 0.1651  # m^2/s (docs/physics/air.md 4.1)
 ML_50KV_FIELD = 5e6  # V/m
 
 
@@ -133,7 +133,7 @@ def gaussian_drift(*, geometry: str = "2d", n_per_axis: int = 41, sigma0: float 
                    diffusion: float = ML_50KV_DIFFUSION, t_end: float = 0.0,
                    total: float = 1e6, h_factor: float = 1.3, cfl: float = 0.25,
                    seed: int = 0) -> Scene:
-    """Electron cloud drifting and diffusing in a uniform field (air.md 4.1; no space charge).
+    """Electron cloud drifting and diffusing in a uniform field (docs/physics/air.md 4.1; no space charge).
 
     Defaults: Morrow-Lowke at 50 kV/cm (v = 2.19e5 m/s, D = 0.1651 m^2/s), sigma0 = 5 um,
     t_end = 0 -> 1.5 sigma0^2 / D (the variance grows 4x). The lattice spans +-5 final sigmas.
@@ -163,7 +163,7 @@ def gaussian_drift(*, geometry: str = "2d", n_per_axis: int = 41, sigma0: float 
         solver=Solver(field_kernel=None, safety=Safety(cfl=cfl)),
         t_end=t_end, observe_every=10, chunk_steps=100, seed=seed,
         reference=GaussianDriftReference(center, sigma0, total, v, diffusion),
-        description="Gaussian electron cloud, uniform field, constant mu and D (air.md 4.1).",
+        description="Gaussian electron cloud, uniform field, constant mu and D (docs/physics/air.md 4.1).",
     )
 
 
@@ -251,7 +251,7 @@ def dielectric_relaxation(*, radius_cells: float = 6.0, spacing: float = 1e-5,
                           integrator: str = "midpoint", drift_scheme: str = "explicit",
                           safety: float = 0.1, dt_fixed: float = 0.0, t_end: float = 0.0,
                           h_factor: float = 1.3, jitter: float = 0.0, seed: int = 0) -> Scene:
-    """Net charge in a uniform plasma ball decays as exp(-t/tau), tau = eps0/(e n mu) (air.md 4.5).
+    """Net charge in a uniform plasma ball decays as exp(-t/tau), tau = eps0/(e n mu) (docs/physics/air.md 4.5).
 
     Electrons drift (mu = 438 cm^2/(V s)), ions immobile, n = 1e14 cm^-3 (tau = 12.6 ps);
     t_end = 0 -> 3 tau. ``dt_fixed`` > 0 switches the limiters off (stability study); ``jitter``
@@ -316,7 +316,7 @@ class UniformPlasma:
 class AvalancheReference:
     """Totals at fixed field: N_e = N_e0 e^{nu t}, N_+ = N_+0 + nu_i N_e0 (e^{nu t} - 1)/nu,
     N_- = N_-0 + nu_a N_e0 (e^{nu t} - 1)/nu, nu = nu_i - nu_a (Morrow-Lowke, no detachment or
-    recombination); nu_eff(50 kV/cm) = 2.680e9 1/s (air.md 4.2)."""
+    recombination); nu_eff(50 kV/cm) = 2.680e9 1/s (docs/physics/air.md 4.2)."""
 
     field: float
     gas_density: float
@@ -353,7 +353,7 @@ def avalanche(*, field: float = ML_50KV_FIELD, n_per_axis: int = 16, size: float
                      background=full.background)
     from ..chemistry.air import N0_MORROW_LOWKE
 
-    N = N0_MORROW_LOWKE  # 2.5e25 m^-3: the density of air.md's check values
+    N = N0_MORROW_LOWKE  # 2.5e25 m^-3: the density of docs/physics/air.md's check values
     electron = ParticleSpecies("e", -1, units.ELECTRON_MASS, Transport(motion="drift", mobility="morrow_lowke"))
     pos_ion = ParticleSpecies("M+", +1, 28.85 * units.AMU, Transport(motion="immobile"))
     neg_ion = ParticleSpecies("M-", -1, 32.0 * units.AMU, Transport(motion="immobile"))
