@@ -6,8 +6,9 @@ Everything is SI. See README.md for the model, the architecture map and the CLI.
 from __future__ import annotations
 
 from ._version import __version__
-from . import units
+from . import stop, units
 from .scene import ExternalField, Gas, ParticleSpecies, Safety, Scene, Solver, Transport
+from .setup import Setup
 from .state import State, make_state
 from .step import make_step
 from .run import Result, rollout, simulate
@@ -15,9 +16,11 @@ from .run import Result, rollout, simulate
 __all__ = [
     "__version__",
     # subpackages and modules (scenes, field, chemistry, ensemble, calibrate: imported on first use)
-    "scenes", "field", "chemistry", "units", "ensemble", "calibrate",
+    "scenes", "field", "chemistry", "units", "stop", "ensemble", "calibrate",
     # what a run compiles
     "Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField", "Solver", "Safety",
+    # how a run starts and ends (initial condition, seed, t_end, reference, stop criteria)
+    "Setup",
     # the particle state and the step
     "State", "make_state", "make_step",
     # drivers

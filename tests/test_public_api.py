@@ -7,9 +7,9 @@ import types
 
 import jaxspark
 
-MODULES = {"scenes", "field", "chemistry", "units", "ensemble", "calibrate"}
+MODULES = {"scenes", "field", "chemistry", "units", "stop", "ensemble", "calibrate"}
 CLASSES = {"Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField", "Solver", "Safety",
-           "State", "Result"}
+           "State", "Result", "Setup"}
 FUNCTIONS = {"make_state", "make_step", "simulate", "rollout"}
 
 
