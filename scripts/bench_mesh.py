@@ -14,12 +14,12 @@ Run: python scripts/bench_mesh.py [--n 100000] [--mesh 512 512] [--repeats 5]
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import time
 from pathlib import Path
+
+import _bench
 
 import numpy as np
 
@@ -28,42 +28,16 @@ OUT = ROOT / "docs" / "benchmarks" / "mesh.json"
 
 
 def _machine():
-    import jax
-
-    cpu = "unknown"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu_count": os.cpu_count(),
-        "cpu": cpu,
-        "platform": platform.platform(),
-        "jax": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()],
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "load_average_start": os.getloadavg(),
-        "note": "shared machine: other jobs ran beside this one; medians after compile",
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
+    m = _bench.machine()
+    m.update(load_average_start=os.getloadavg(), xla_flags=os.environ.get("XLA_FLAGS", ""),
+             note="shared machine: other jobs ran beside this one; medians after compile")
+    return m
 
 
 def _time(fn, repeats):
-    import jax
-
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "first_call_s": first, "runs_s": ts}
+    t = _bench.timed(fn, repeat=repeats)
+    return {"median_s": t.median_s, "min_s": t.min_s, "first_call_s": t.first_call_s,
+            "compile_s": t.compile_s, "repeats": t.repeats, "runs_s": list(t.times_s)}
 
 
 def run(n, mesh, repeats, dtype_name, h_over):
@@ -144,8 +118,7 @@ def main():
     res = {"machine": machine, "goal": {"field_s": 0.1, "grad_over_forward": 3.0}, "rows": rows}
     res["machine"]["load_average_end"] = os.getloadavg()
     res["machine"]["jax_enable_x64"] = x64
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1) + "\n")
+    _bench.write_json(str(args.out), res)
     for r in rows:
         print(f"{r['dtype']}: field {r['field']['median_s']:.3f} s (deposit {r['deposit']['median_s']:.3f}, solve "
               f"{r['solve']['median_s']:.3f}, interpolate {r['interpolate']['median_s']:.3f}); grad "

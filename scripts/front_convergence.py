@@ -18,9 +18,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 
+import _bench  # noqa: E402
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -146,7 +146,7 @@ def main():
             plot(json.load(f))
         return
     default_ppe = jaxspark.scenes.defaults("planar-front")["particles_per_efold"]
-    data = {"machine": f"{platform.node()} ({os.cpu_count()} cpus, shared; timings noisy)",
+    data = {"machine": _bench.machine(), "note": "shared machine: timings noisy",
             "default_particles_per_efold": default_ppe, "runs": [], "profiles": []}
     if a.merge and os.path.exists(JSON):
         with open(JSON) as f:
@@ -162,9 +162,7 @@ def main():
         data["runs"] = [q for q in data["runs"]
                         if (q["ppe"], q["polarity"]) != (r["ppe"], r["polarity"])] + [r]
         data["runs"].sort(key=lambda q: (q["polarity"], q["ppe"]))
-        os.makedirs(os.path.dirname(JSON), exist_ok=True)
-        with open(JSON, "w") as f:
-            json.dump(data, f, indent=1)
+        _bench.write_json(JSON, data, indent=1)
     for ppe in a.ppe:
         r, profs, ref = run(a.field, ppe, profiles=a.profiles if ppe == default_ppe else 0)
         data["reference"] = ref
