@@ -402,7 +402,7 @@ def dt_limits(scene: Scene, state: State, env: Env, params, t_stop: Float[ArrayL
     lim["t_end"] = remaining
     if sv.dt_fixed is not None:
         lim["fixed"] = jnp.asarray(sv.dt_fixed, dtype)
-        return jnp.stack([lim[k] for k in LIMITERS])
+        return _balance_last_steps(lim, remaining, halve=False)
     h = state.h
     mu = tr.species_mobility(scene, params, state.species, env.E_abs, N_gas)
     speed = jnp.where(tab.is_drift, mu * env.E_abs, 0.0)
@@ -432,7 +432,30 @@ def dt_limits(scene: Scene, state: State, env: Env, params, t_stop: Float[ArrayL
     finite_any = jnp.isfinite(jnp.min(jnp.stack([lim[k] for k in LIMITERS if k != "t_end"])))
     # nothing limits the step (e.g. everything immobile): take t_end/100 so runs still advance
     lim["fallback"] = jnp.where(finite_any, inf, jnp.asarray(scene.t_end / 100.0, dtype))
-    return jnp.stack([lim[k] for k in LIMITERS])
+    return _balance_last_steps(lim, remaining)
+
+
+# a last step may exceed the binding limiter by this fraction instead of leaving a sliver
+LAST_STEP_STRETCH = 1e-6
+
+
+def _balance_last_steps(lim, remaining, halve=True):
+    """Stack the limits, with the t_end entry set so a run ends without a sliver step.
+
+    With dt the smallest other limit and r = t_stop - t the time left: r <= (1 + s) dt takes r
+    (s = LAST_STEP_STRETCH; other entries below r are raised just above it for that step); dt < r < 2 dt
+    takes r/2, so the last two steps share the remainder (each > dt/2; not with
+    ``halve=False``, the dt_fixed case, which keeps its fixed steps); otherwise the t_end entry
+    is r and does not bind.
+    """
+    names = [k for k in LIMITERS if k != "t_end"]
+    others = jnp.min(jnp.stack([lim[k] for k in names]))
+    stretch = remaining <= others * (1.0 + LAST_STEP_STRETCH)
+    halve = (~stretch) & (remaining < 2.0 * others) & halve
+    above = jnp.nextafter(remaining, jnp.inf)  # so the t_end entry binds that step
+    out = {k: jnp.where(stretch & (lim[k] <= remaining), above, lim[k]) for k in names}
+    out["t_end"] = jnp.where(halve, 0.5 * remaining, remaining)
+    return jnp.stack([out[k] for k in LIMITERS])
 
 
 def _chemistry_relative_rate(scene, state, env, params):

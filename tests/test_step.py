@@ -297,3 +297,23 @@ def test_vmap_over_params():
     single = [float(jax.jit(run)(x)) for x in logs]
     np.testing.assert_allclose(np.asarray(batch), single, rtol=1e-12)
     assert batch[2] > batch[1] > batch[0]  # higher mobility, more field work in 50 steps
+
+
+def test_run_to_t_end_balances_its_last_steps_and_ignores_chunking():
+    """A run to t_end whose limiter (dt_max = 1 ps) does not divide t_end ends without a sliver:
+    the last step is >= 0.4 of the one before (the last two share the remainder); a remainder
+    of 5e-13 relative is absorbed by the last step, so the step count does not depend on how
+    the run is chunked (the CLI's --frame-every)."""
+    solver = Solver(field_kernel=None, dt_max=1e-12)
+    sc = _momentum_scene(t_end=3.705e-11, observe_every=1, solver=solver)
+    dt = np.asarray(jaxspark.simulate(sc).observables["dt"])
+    assert dt[-1] >= 0.4 * dt[-2], dt[-3:]
+    t37 = float(jaxspark.simulate(sc, n_steps=37).state.time)
+    sc = sc.replace(t_end=t37 * (1 + 5e-13))
+    runs = [jaxspark.simulate(sc, chunk_steps=c) for c in (50, 37)]
+    for res in runs:
+        assert res.stop_reason == "t_end"
+        assert float(res.state.time) == pytest.approx(sc.t_end, rel=1e-14)
+        dt = np.asarray(res.observables["dt"])
+        assert dt[-1] >= 0.4 * dt[-2], dt[-3:]
+    assert runs[0].n_steps == runs[1].n_steps == 37
