@@ -127,7 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scene override (TOML literal value; 'run.KEY' sets a run setting); "
                    "repeatable")
     r.add_argument("--out", metavar="F.h5", default=None,
-                   help="output H5MD file (default run.h5; with --resume: the resumed file)")
+                   help="output H5MD file; missing directories are created (default ./run.h5, "
+                   "announced on stderr; with --resume: the resumed file)")
+    r.add_argument("--force", action="store_true",
+                   help="overwrite an existing output file (and its checkpoint)")
     r.add_argument("--resume", metavar="F.h5", default=None,
                    help="continue the run whose output is F.h5 from its checkpoint F.h5.ckpt")
     r.add_argument("--frame-every", type=_int_at_least(1, "an integer >= 1"), metavar="K",
@@ -154,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "examples/calibrate_avalanche.toml). Writes the loss and parameter "
                        "history and the fitted params with uncertainties to HDF5.")
     c.add_argument("config", metavar="CONFIG.toml")
+    c.add_argument("--out-dir", metavar="DIR", default=".",
+                   help="where the history and report go (relative [output] paths resolve here; "
+                   "created if missing; default: the current directory)")
     return p
 
 
@@ -377,6 +383,29 @@ def _prepare_resume(args: argparse.Namespace):
     return info, spec
 
 
+def _new_output(name: str, path: str, *, force: bool) -> str:
+    """``path`` of a new run file: missing directories created; ConfigError if it exists
+    (unless ``force``: then it and its checkpoint are removed)."""
+    from . import io as jio
+
+    p = os.fspath(path)
+    if p and not os.path.isdir(p) and os.path.exists(p) and not force:
+        raise ConfigError(f"{name}: {p!r} exists; pass --force to overwrite it "
+                          f"(or --resume {p} to continue it)")
+    parent = os.path.dirname(os.path.abspath(p)) if p else ""
+    if p and not os.path.isdir(p) and not os.path.isdir(parent):
+        try:
+            os.makedirs(parent, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"{name}: cannot create directory {parent!r}: {exc.strerror}") from None
+    p = check_writable_path(name, p)
+    if force:
+        for old in (p, jio.checkpoint_path(p)):
+            if os.path.isfile(old):
+                os.remove(old)
+    return p
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from . import io as jio
 
@@ -385,8 +414,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         resume_info, spec = _prepare_resume(args)
         out = args.resume
     else:
-        out = check_writable_path("--out", args.out or "run.h5")
+        out = _new_output("--out", args.out or "run.h5", force=args.force)
         spec = resolve_spec(args.scene, args)
+        if args.out is None:
+            print(f"{PROG} run: writing {os.path.abspath(out)} (no --out given)", file=sys.stderr,
+                  flush=True)
     writer = resume_info.writer if resume_info is not None else None
     import jax
 
@@ -729,7 +761,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from . import calibrate as _calibrate
 
     try:
-        result = _calibrate.calibrate_from_config(args.config)
+        out_dir = os.path.abspath(args.out_dir)
+        os.makedirs(out_dir, exist_ok=True)
+
+        def announce(history, report):
+            where = f"history to {history}" + (f", report to {report}" if report else "")
+            print(f"jaxspark calibrate: writing {where}", file=sys.stderr, flush=True)
+
+        result = _calibrate.calibrate_from_config(args.config, out_dir=out_dir, announce=announce)
     except ConfigError:
         raise
     except ValueError as exc:
@@ -743,11 +782,29 @@ _COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "summary": cmd_summary, "plot
              "calibrate": cmd_calibrate}
 
 
+_NUMBER_FLAGS = ("--t-end", "--n", "--seed", "--n-steps", "--frame-every", "--checkpoint-every")
+
+
+def _join_negative_numbers(argv: Sequence[str]) -> list:
+    """``--flag -1e-9`` -> ``--flag=-1e-9``, so argparse reports the value's problem ("expected a
+    time > 0") instead of "expected one argument" (it takes -1e-9 for an option)."""
+    out = list(argv)
+    for i in range(len(out) - 1, 0, -1):
+        prev, tok = out[i - 1], out[i]
+        if prev in _NUMBER_FLAGS and tok.startswith("-") and len(tok) > 1:
+            try:
+                float(tok)
+            except ValueError:
+                continue
+            out[i - 1:i + 1] = [f"{prev}={tok}"]
+    return out
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of the ``jaxspark`` console script; returns the exit code."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parser.parse_args(_join_negative_numbers(sys.argv[1:] if argv is None else argv))
     except SystemExit as exc:  # --help, --version, usage errors
         return int(exc.code) if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     if args.command is None:

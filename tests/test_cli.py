@@ -29,6 +29,7 @@ from jaxspark.state import make_state
 from jaxspark.validate import ConfigError, check_overrides
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
+EXAMPLE_CALIBRATION = os.path.join(TESTS, "..", "examples", "calibrate_avalanche.toml")
 
 
 # =============================================================================================
@@ -237,6 +238,8 @@ BAD_FLAGS = [
     (["run", "walk", "--n", "4.5"], "argument --n: expected an integer >= 1, got '4.5'"),
     (["run", "walk", "--seed", "-1"], "argument --seed: expected an integer >= 0, got -1"),
     (["run", "walk", "--t-end=-1e-7"], "argument --t-end: expected a time > 0 in seconds"),
+    (["run", "walk", "--t-end", "-1e-9"], "argument --t-end: expected a time > 0 in seconds, got '-1e-9'"),
+    (["run", "walk", "--n-steps", "-3"], "argument --n-steps: expected an integer >= 1, got -3"),
     (["run", "walk", "--t-end", "soon"], "argument --t-end: expected a time > 0 in seconds, got 'soon'"),
     (["run", "walk", "--t-end", "nan"], "argument --t-end: expected a time > 0 in seconds, got 'nan'"),
     (["run", "walk", "--checkpoint-every", "-2"], "argument --checkpoint-every: expected an integer >= 0"),
@@ -254,6 +257,7 @@ def test_bad_flags(fakes, capsys, argv, fragment):
 
 def test_bad_run_inputs(fakes, capsys, tmp_path):
     out = str(tmp_path / "o.h5")
+    (tmp_path / "afile").write_text("")
     cases = [
         (["run", "wlak", "--out", out], ["unknown value 'wlak'", "did you mean 'walk'?",
                                          "walk, walk-fast"]),
@@ -267,8 +271,8 @@ def test_bad_run_inputs(fakes, capsys, tmp_path):
          ["unknown run setting", "did you mean 't_end'?"]),
         (["run", "walk", "--set", "run.t_end=-1.0", "--out", out], ["t_end: got -1.0 s, expected > 0 s"]),
         (["run", "walk", "--n", "20000", "--out", out], ["n: got 20000; expected at most 10000"]),
-        (["run", "walk", "--out", str(tmp_path / "no" / "dir" / "o.h5")],
-         ["--out: cannot write", "does not exist"]),
+        (["run", "walk", "--out", str(tmp_path / "afile" / "o.h5")],
+         ["--out: cannot create directory", "afile"]),
         (["run", "walk", "--out", str(tmp_path)], ["--out:", "is a directory"]),
         (["run", str(tmp_path / "missing.toml"), "--out", out], ["missing.toml", "does not exist"]),
         (["run", "--out", out], ["give a scene name or a .toml scene file"]),
@@ -361,6 +365,42 @@ def test_run_writes_h5md_and_summary(fakes, capsys, tmp_path):
     assert s["mean_steps_per_particle"] == 12.0
     assert s["observables_final"]["mean_speed"] == pytest.approx(
         float(traj.observables["mean_speed"].value[-1]))
+
+
+def test_run_refuses_to_overwrite_without_force(fakes, capsys, tmp_path, monkeypatch):
+    """An existing output is kept (one line, exit 2) unless --force; --out creates missing
+    directories; without --out the default ./run.h5 is announced on stderr."""
+    out = tmp_path / "new" / "dir" / "r.h5"
+    argv = ["run", "walk", "--n", "3", "--n-steps", "6", "--no-progress", "--out", str(out)]
+    code, _, err = run_cli(argv, capsys)
+    assert code == 0, err
+    assert io.read_h5md(out).step[-1] == 6
+    code, _, err = run_cli(argv[:5] + ["1"] + argv[6:], capsys)
+    assert code == 2
+    assert err.strip().splitlines() == [
+        f"jaxspark run: error: --out: {str(out)!r} exists; pass --force to overwrite it "
+        f"(or --resume {out} to continue it)"]
+    assert io.read_h5md(out).step[-1] == 6  # untouched
+    code, _, err = run_cli(argv[:5] + ["1"] + argv[6:] + ["--force"], capsys)
+    assert code == 0, err
+    assert io.read_h5md(out).step[-1] == 1
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run_cli(argv[:6] + ["--no-progress"], capsys)
+    assert code == 0, err
+    assert f"writing {tmp_path / 'run.h5'} (no --out given)" in err
+    assert (tmp_path / "run.h5").exists()
+
+
+def test_calibrate_output_goes_to_out_dir(tmp_path, monkeypatch):
+    """Relative [output] paths resolve against out_dir (the CLI's --out-dir, default the current
+    directory), not the config's directory; data files still resolve next to the config."""
+    from jaxspark import calibrate as cal
+
+    cfg = cal.load_config(EXAMPLE_CALIBRATION, synthesize=False, out_dir=tmp_path / "o")
+    assert cfg["history"] == str(tmp_path / "o" / "calibrate_avalanche_history.h5")
+    assert cfg["report_path"] in (None, str(tmp_path / "o" / "calibrate_avalanche_report.json"))
+    p = cli.build_parser().parse_args(["calibrate", "c.toml"])
+    assert p.out_dir == "."
 
 
 def test_run_from_toml_and_t_end(fakes, capsys, tmp_path):

@@ -53,12 +53,15 @@ def _read_series_file(path: str, where: str) -> dict:
                           "time, value (and optionally sigma)") from None
 
 
-def load_config(path: str | os.PathLike, *, synthesize: bool = True) -> dict:
+def load_config(path: str | os.PathLike, *, synthesize: bool = True,
+                out_dir: str | os.PathLike | None = None) -> dict:
     """Parse and validate a calibration TOML file (layout: examples/calibrate_avalanche.toml).
 
     Returns the keyword arguments of :func:`calibrate` plus ``scene`` (built), ``data`` and,
     if the file has a [synthetic] table, ``truth``. synthesize=False skips running the model
-    for synthetic data (``data`` is then None; a quick validity check of a file)."""
+    for synthetic data (``data`` is then None; a quick validity check of a file). Relative
+    [output] paths (default history: CONFIG_history.h5) resolve against ``out_dir`` (None: the
+    config's directory); data files always resolve against the config's directory."""
     import tomllib
 
     from .. import scenes
@@ -147,26 +150,32 @@ def load_config(path: str | os.PathLike, *, synthesize: bool = True) -> dict:
             data.append(Series(**sp))
     output = dict(cfg.get("output", {}))
     check_keys(output, OUTPUT_KEYS, where=f"{where}[output]")
-    hist = output.get("history", os.path.splitext(path)[0] + "_history.h5")
-    out["history"] = hist if os.path.isabs(hist) else os.path.join(base, hist)
+    dest = base if out_dir is None else os.path.abspath(os.fspath(out_dir))
+    hist = output.get("history", os.path.splitext(os.path.basename(path))[0] + "_history.h5")
+    out["history"] = hist if os.path.isabs(hist) else os.path.join(dest, hist)
     rep = output.get("report")
-    out["report_path"] = None if rep is None else (rep if os.path.isabs(rep) else os.path.join(base, rep))
+    out["report_path"] = None if rep is None else (rep if os.path.isabs(rep) else os.path.join(dest, rep))
     with open(path, encoding="utf-8") as fh:
         out["config_text"] = fh.read()
     out.update(scene=scene, data=data, fit=fit)
     return out
 
 
-def calibrate_from_config(path: str | os.PathLike) -> dict:
+def calibrate_from_config(path: str | os.PathLike, out_dir: str | os.PathLike | None = None,
+                          announce=None) -> dict:
     """Run the calibration a TOML file describes; returns the report dict (JSON-ready).
 
     The report (fitted multipliers with 68 % intervals or "not identifiable", chi2,
     eigenvalues of J^T J, status, history path, and the planted truth if the data were
-    synthetic) is also written as JSON to [output] report if given."""
-    cfg = load_config(path)
+    synthetic) is also written as JSON to [output] report if given. ``out_dir``: where relative
+    output paths go (None: next to the config); ``announce(history, report)`` is called once
+    before the fit starts (the CLI prints where it writes)."""
+    cfg = load_config(path, out_dir=out_dir)
     truth = cfg.pop("truth", None)
     report_path = cfg.pop("report_path", None)
     scene, data, fit = cfg.pop("scene"), cfg.pop("data"), cfg.pop("fit")
+    if announce is not None:
+        announce(cfg.get("history"), report_path)
     res = calibrate(scene, data, fit, **cfg)
     rep = {k: v for k, v in res.report.items() if k not in ("fisher", "eigenvectors", "covariance")}
     rep["scene"] = scene.name
