@@ -479,6 +479,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     def checkpoint(state, carry) -> None:
         nonlocal last_ckpt_step
         meta = {"scene_toml": scene_toml, "h5md": os.path.basename(out),
+                "run_id": getattr(writer, "run_id", None),
                 "wall_time_s": prev_wall + time.perf_counter() - wall0}
         jio.save_checkpoint(jio.checkpoint_path(out), state, carry, meta=meta)
         last_ckpt_step = int(state.step)

@@ -19,6 +19,7 @@ import getpass
 import json
 import os
 import tempfile
+import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Optional, Sequence
@@ -290,6 +291,7 @@ class H5MDWriter:
         par.attrs["jaxspark_version"] = _str_attr(__version__)
         par.attrs["geometry"] = _str_attr(geometry)
         par.attrs["group"] = _str_attr(group)
+        par.attrs["run_id"] = _str_attr(uuid.uuid4().hex)
         par.create_dataset("scene_toml", data=_str_attr(scene_toml))
         if dom is not None:
             ds = par.create_dataset("domain", data=dom)
@@ -301,6 +303,13 @@ class H5MDWriter:
             ds.attrs["unit"] = _str_attr("e")
         par.create_group("run")
         f.flush()
+
+    @property
+    def run_id(self) -> Optional[str]:
+        """The file's identity (a random hex id written at creation; None in older files):
+        checkpoints store it so :func:`resume` can tell they belong to this file."""
+        v = self._f["parameters"].attrs.get("run_id")
+        return None if v is None else _decode(v)
 
     # -- reopening ------------------------------------------------------------------------
     @classmethod
@@ -1036,6 +1045,27 @@ class Resume(NamedTuple):
     scene_toml: str
 
 
+def _check_checkpoint_owner(path: str, ck_path: str, meta: Mapping[str, Any]) -> None:
+    """ValueError if the checkpoint's meta names another file: a different run_id, or (files
+    without one) a different resolved scene."""
+    try:
+        with h5py.File(path, "r") as f:
+            par = f["parameters"]
+            rid = par.attrs.get("run_id")
+            rid = None if rid is None else _decode(rid)
+            scene = _decode(par["scene_toml"][()]) if "scene_toml" in par else None
+    except (OSError, KeyError) as exc:
+        raise ValueError(f"{path}: not a readable jaxspark H5MD file ({exc})") from None
+    ck_rid, ck_scene = meta.get("run_id"), meta.get("scene_toml")
+    if rid is not None and ck_rid is not None:
+        if rid != ck_rid:
+            raise ValueError(f"{path}: the checkpoint {ck_path!r} belongs to another run "
+                             f"(its file was {meta.get('h5md', '?')!r}); not resuming")
+    elif scene is not None and ck_scene is not None and scene.strip() != ck_scene.strip():
+        raise ValueError(f"{path}: the checkpoint {ck_path!r} was written for another scene "
+                         f"(its file was {meta.get('h5md', '?')!r}); not resuming")
+
+
 def resume(h5md_path: str | os.PathLike, *, like_extra: Any = None) -> Resume:
     """Prepare to continue a run whose output is ``h5md_path``.
 
@@ -1048,6 +1078,7 @@ def resume(h5md_path: str | os.PathLike, *, like_extra: Any = None) -> Resume:
     if not os.path.exists(ck_path):
         raise ValueError(f"{p}: no checkpoint {ck_path!r} to resume from")
     ck = load_checkpoint(ck_path, like_extra=like_extra)
+    _check_checkpoint_owner(p, ck_path, ck.meta)
     try:
         writer = H5MDWriter.reopen(p)
     except OSError as exc:

@@ -403,6 +403,23 @@ def test_calibrate_output_goes_to_out_dir(tmp_path, monkeypatch):
     assert p.out_dir == "."
 
 
+def test_resume_refuses_a_checkpoint_from_another_file(fakes, capsys, tmp_path):
+    """A checkpoint copied next to another run's file is detected (the file's run_id is stored
+    in the checkpoint): one line, exit 2, the file left as it was."""
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    for out, n in ((a, "3"), (b, "4")):
+        code, _, err = run_cli(["run", "walk", "--n", n, "--n-steps", "6", "--no-progress",
+                                "--out", str(out)], capsys)
+        assert code == 0, err
+    steps = io.read_h5md(a).step.tolist()
+    os.replace(io.checkpoint_path(b), io.checkpoint_path(a))
+    code, _, err = run_cli(["run", "--resume", str(a), "--n-steps", "2", "--no-progress"], capsys)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "belongs to another run" in lines[0] and "'b.h5'" in lines[0]
+    assert io.read_h5md(a).step.tolist() == steps
+
+
 def test_run_from_toml_and_t_end(fakes, capsys, tmp_path):
     p = tmp_path / "walk.toml"
     p.write_text('scene = "walk"\n[run]\nt_end = 1.2e-8\nframe_every = 4\n[overrides]\nn = 3\n')
