@@ -142,8 +142,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="floating-point precision of the run (default float64)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    s = sub.add_parser("summary", help="print one JSON object summarising a run",
-                       description="Summarise an H5MD run file as one JSON object on stdout.")
+    s = sub.add_parser("summary", help="summarise a run (JSON; a table on a terminal)",
+                       description="Summarise an H5MD run file: one JSON object on stdout (for "
+                       "machines; the default when stdout is not a terminal) or a short table "
+                       "(--pretty; the default on a terminal). Every key is described in "
+                       "docs/summary.md.")
+    fmt = s.add_mutually_exclusive_group()
+    fmt.add_argument("--pretty", dest="pretty", action="store_true", default=None,
+                     help="a short human-readable table")
+    fmt.add_argument("--json", dest="pretty", action="store_false", help="one JSON object")
     s.add_argument("file", metavar="F.h5")
 
     pl = sub.add_parser("plot", help="write the figures of a run (PNG)",
@@ -726,8 +733,45 @@ def cmd_summary(args: argparse.Namespace) -> int:
         print(f"{PROG}: diagnostics.summary failed: {type(exc).__name__}: {exc}",
               file=sys.stderr)
         status = EXIT_FAILURE
-    print(json.dumps(_json_safe(out), sort_keys=False))
+    pretty = args.pretty if args.pretty is not None else sys.stdout.isatty()
+    if pretty:
+        print(summary_table(_json_safe(out)))
+    else:
+        print(json.dumps(_json_safe(out), sort_keys=False))
     return status
+
+
+def summary_table(summary: dict, width: int = 34) -> str:
+    """The summary as ``key  value`` lines: nested blocks as dotted keys, numbers to 4 digits,
+    per-species lists inline; the long observables_final / observable_units blocks as one
+    ``observable = value unit`` line each."""
+    units = summary.get("observable_units") or {}
+    lines = []
+
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        if isinstance(v, list):
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
+        return str(v)
+
+    def walk(prefix, d):
+        for k, v in d.items():
+            if k in ("observables_final", "observable_units"):
+                continue
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                walk(key + ".", v)
+            else:
+                lines.append(f"{key:<{width}} {fmt(v)}")
+
+    walk("", summary)
+    finals = summary.get("observables_final") or {}
+    if finals:
+        lines.append("final observables:")
+        for k, v in finals.items():
+            lines.append(f"  {k:<{width - 2}} {fmt(v)} {units.get(k) or ''}".rstrip())
+    return "\n".join(lines)
 
 
 def cmd_plot(args: argparse.Namespace) -> int:

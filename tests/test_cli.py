@@ -688,6 +688,24 @@ def test_summary_power_and_ledgers(capsys, tmp_path):
     assert cl["outflow_C"] == pytest.approx(2e6 * e, rel=1e-14)
     assert cl["relative_residual"] < 1e-12
     assert s["observable_units"]["power"] == "W"
+    code, table, err = run_cli(["summary", str(path), "--pretty"], capsys)
+    assert code == 0, err
+    rows = dict(line.split(None, 1) for line in table.splitlines() if not line.endswith(":"))
+    assert rows["total_power_W"] == "2" and rows["energy_ledger.relative_residual"] == "5e-10"
+    assert rows["power"] == "2 W"
+    # every key the summary prints is documented in docs/summary.md
+    doc = open(os.path.join(TESTS, "..", "docs", "summary.md"), encoding="utf-8").read()
+
+    def keys(d, prefix=""):
+        for k, v in d.items():
+            if k in ("observables_final", "observable_units"):
+                yield prefix + k
+            elif isinstance(v, dict):
+                yield from keys(v, prefix + k + ".")
+            else:
+                yield prefix + k
+    missing = [k for k in keys(s) if f"`{k.split('.')[-1]}`" not in doc]
+    assert not missing, missing
 
 
 def test_summary_merges_diagnostics(monkeypatch, capsys, tmp_path):
