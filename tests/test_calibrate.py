@@ -349,3 +349,21 @@ def test_planted_truth_leader_tip_mobility():
                         progress=False)
     assert abs(res.multipliers["mobility"] / 1.3 - 1) < 0.05
     assert abs(res.multipliers["tip"] / 0.9 - 1) < 0.05
+
+
+def test_progress_shows_iterations_loss_and_convergence_without_eta(capsys):
+    """The calibration bar names the iteration, the loss and both convergence measures with
+    their tolerances; it has no ETA / percentage from max_iter and ends with the status when
+    the fit converges early (r = theta - 1: lbfgs converges in a few of 60 iterations)."""
+    import jax.numpy as jnp
+
+    from jaxspark.calibrate.optimise import minimize
+
+    tr = minimize(lambda th: (th - 1.0, {"overflow": jnp.asarray(False)}), jnp.zeros(2),
+                  optimizer="lbfgs", max_iter=60, progress=True)
+    assert tr.status == "converged"
+    err = capsys.readouterr().err
+    last = err.replace("\r", "\n").strip().splitlines()[-1]
+    assert "converged" in last and "(max 60)" in last and "loss=" in last
+    assert "|g|=" in last and "(tol" in last
+    assert "%" not in err and "<" not in err  # no percentage, no ETA

@@ -136,7 +136,10 @@ def minimize(residual_fn: Callable, theta0, *, lower=None, upper=None, mode: str
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=int(max_iter), desc=f"calibrate ({optimizer}, {mode})", leave=False)
+        # no percentage or ETA from max_iter (a fit usually converges long before it); the
+        # postfix shows the loss and both convergence measures against their tolerances
+        bar = tqdm(total=int(max_iter), desc=f"calibrate ({optimizer}, {mode})", leave=True,
+                   bar_format="{desc}: iteration {n_fmt} (max {total_fmt}) [{elapsed}]{postfix}")
 
     def record(k, th, loss, grad, aux, r=None, J=None) -> bool:
         th = np.asarray(th)
@@ -150,7 +153,13 @@ def minimize(residual_fn: Callable, theta0, *, lower=None, upper=None, mode: str
             callback(k, th, loss, g)
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{loss:.4g}")
+            post = {"loss": f"{loss:.4g}"}
+            if np.all(np.isfinite(g)):
+                post["|g|"] = f"{projected_grad_norm(th, g):.2e} (tol {gtol:g})"
+            if len(hist["loss"]) > 1:
+                rel = abs(hist["loss"][-2] - loss) / max(abs(loss), 1e-300)
+                post["rel.decrease"] = f"{rel:.2e} (tol {tol:g})"
+            bar.set_postfix(post, refresh=False)
         if aux is not None and bool(aux["overflow"]):
             state["status"] = "overflow"
             state["message"] = (f"neighbour list overflowed at iteration {k} (theta = "
@@ -269,6 +278,8 @@ def minimize(residual_fn: Callable, theta0, *, lower=None, upper=None, mode: str
                 prev = float(loss)
     finally:
         if bar is not None:
+            bar.set_description_str(f"calibrate ({optimizer}, {mode}) {state['status']}",
+                                    refresh=False)
             bar.close()
     h = {"iteration": np.asarray(hist["iteration"], np.int64),
          "loss": np.asarray(hist["loss"], float),
