@@ -53,7 +53,7 @@ EXIT_FAILURE = 1
 EXIT_USAGE = 2
 
 
-class _Interrupted(Exception):
+class _Interrupted(BaseException):  # like KeyboardInterrupt: no `except Exception` takes it
     def __init__(self, signum: int):
         super().__init__(signum)
         self.signum = signum
@@ -427,6 +427,12 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"{PROG} run: writing {os.path.abspath(out)} (no --out given)", file=sys.stderr,
                   flush=True)
     writer = resume_info.writer if resume_info is not None else None
+
+    def phase(text: str) -> None:  # one line per start-up phase, on a terminal or not
+        if not args.no_progress:
+            print(f"{PROG} run: {text}", file=sys.stderr, flush=True)
+
+    phase(f"building scene {spec['scene']!r}" + (f" (resuming {out})" if resume_info else ""))
     import jax
 
     # before any array exists: float64 unless the scene file / flag asks for float32
@@ -442,6 +448,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         else:
             scene_toml = _resolved_toml(spec, scene)
             carry0 = None
+            phase("building the initial state")
             try:
                 state0 = scene.initial_state()
             except ValueError as exc:
@@ -509,9 +516,15 @@ def cmd_run(args: argparse.Namespace) -> int:
                 last_state = state0
                 checkpoint(state0, None)
             remaining = None if n_steps is None else n_steps - step0
+            phase(f"compiling the step (the first frame includes it); Ctrl-C stops, "
+                  f"`jaxspark run --resume {out}` continues")
+            first = True
             chunks = iterate_chunks(scene, params, t_end=t_end, n_steps=remaining,
                                     chunk_steps=frame_every, state=state0, carry=carry0)
             for chunk in chunks:
+                if first:
+                    first = False
+                    phase(f"stepping (first frame after {time.perf_counter() - wall0:.1f} s)")
                 write(chunk.state, chunk.observables)
                 last_state, last_carry = chunk.state, chunk.carry
                 step = int(chunk.state.step)
@@ -860,6 +873,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except ConfigError as exc:
         print(f"{PROG} {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except (KeyboardInterrupt, _Interrupted) as exc:  # before a run's own handler (or not a run)
+        signum = exc.signum if isinstance(exc, _Interrupted) else int(signal.SIGINT)
+        print(f"{PROG} {args.command}: interrupted ({signal.Signals(signum).name}) before "
+              "anything was written", file=sys.stderr)
+        return 128 + signum
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -721,3 +721,56 @@ def test_summary_merges_diagnostics(monkeypatch, capsys, tmp_path):
     s = json.loads(out)
     assert s["total_power_W"] == 2.5 and s["nan_value"] is None
     assert s["max_speed_m_s"] == 5.0 and s["max_speed_cm_s"] == 500.0
+
+
+def _start_run(args):
+    """A real `jaxspark run` subprocess with SIGINT at its default (a background pytest may
+    have inherited SIG_IGN), stderr piped line by line."""
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(TESTS),
+               XLA_FLAGS="--xla_cpu_multi_thread_eigen=false")
+    return subprocess.Popen([sys.executable, "-c", "import sys; from jaxspark.cli import main; "
+                             "sys.exit(main())", "run", *args],
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
+def _wait_for(p, fragment, timeout=60.0):
+    t0, seen = time.monotonic(), []
+    while time.monotonic() - t0 < timeout:
+        line = p.stderr.readline()
+        if not line:
+            break
+        seen.append(line)
+        if fragment in line:
+            return seen
+    p.kill()
+    raise AssertionError(f"no {fragment!r} in {seen}")
+
+
+def test_ctrl_c_during_compilation_and_start_up_is_one_line_and_resumable(tmp_path):
+    """A real SIGINT to a real run: while the step compiles (after the phase line says so) the
+    run ends with exit 130, no traceback, one closing line, and a file --resume continues;
+    during start-up (scene being built) it ends with exit 130 and one line too. The phases
+    are printed as they happen (stderr is a pipe, not a terminal)."""
+    out = str(tmp_path / "c.h5")
+    p = _start_run(["dielectric-relaxation", "--n-steps", "100000", "--out", out])
+    seen = _wait_for(p, "compiling the step")
+    assert any("building the initial state" in s for s in seen)
+    time.sleep(0.3)
+    p.send_signal(signal.SIGINT)
+    rest = p.stderr.read()
+    assert p.wait(timeout=60) == 130, rest
+    assert "Traceback" not in rest
+    assert rest.strip().splitlines()[-1].startswith("jaxspark: interrupted at t = ")
+    res = io.resume(out)
+    res.writer.close()
+    assert int(res.checkpoint.state.step) >= 0
+
+    p = _start_run(["dielectric-relaxation", "--n-steps", "100000", "--out",
+                    str(tmp_path / "d.h5")])
+    _wait_for(p, "building scene")
+    p.send_signal(signal.SIGINT)
+    rest = p.stderr.read()
+    assert p.wait(timeout=60) == 130, rest
+    assert "Traceback" not in rest
+    assert len([s for s in rest.strip().splitlines() if "interrupted" in s]) == 1, rest
