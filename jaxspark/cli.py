@@ -430,7 +430,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     def phase(text: str) -> None:  # one line per start-up phase, on a terminal or not
         if not args.no_progress:
-            print(f"{PROG} run: {text}", file=sys.stderr, flush=True)
+            print(f"{PROG} run: [{text}]", file=sys.stderr, flush=True)
 
     phase(f"building scene {spec['scene']!r}" + (f" (resuming {out})" if resume_info else ""))
     import jax

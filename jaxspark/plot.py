@@ -74,7 +74,8 @@ def tip_window(z_tip: float = 0.0, half_width: float = WINDOW_HALF_WIDTH):
 
 def plot_particles(positions, charges, velocities=None, *, alive=None, window=None,
                    z_tip: float = 0.0, tip_charge: Optional[float] = None, time=None,
-                   title: Optional[str] = None, ax=None, segment_fraction: float = 0.1):
+                   title: Optional[str] = None, ax=None, segment_fraction: float = 0.1,
+                   geometry: str = "axisym"):
     """Fig. 3: particles in the window next to the tip ((r, z) in m, charges C, velocities m/s).
 
     Returns (fig, ax). Only particles inside ``window`` (default :func:`tip_window`) are
@@ -113,15 +114,21 @@ def plot_particles(positions, charges, velocities=None, *, alive=None, window=No
                 ax.plot([x * cm, (x + vx * tau) * cm], [z * cm, (z + vz * tau) * cm], color=c,
                         lw=0.8, zorder=2)
             seg_note = f"\nsegment = v x {tau:.2e} s (max |v| = {vmax * cm:.2e} cm/s)"
-    ax.plot([0.0], [z_tip * cm], marker="^", color="k", ms=7, zorder=4, clip_on=False)
-    if tip_charge is not None:
+    axisym = geometry == "axisym"
+    if axisym:  # the tip sits on the symmetry axis; other geometries have neither
+        ax.plot([0.0], [z_tip * cm], marker="^", color="k", ms=7, zorder=4, clip_on=False)
+    if tip_charge is not None and axisym:
         ax.annotate(f"tip Q = {tip_charge:.3g} C", (0.0, z_tip * cm), xytext=(6, -12),
                     textcoords="offset points", fontsize=8)
     ax.set_xlim(r0 * cm, r1 * cm)
     ax.set_ylim(z0 * cm, z1 * cm)
     ax.set_aspect("equal")
-    ax.set_xlabel("r (cm)   [symmetry axis: left edge]")
-    ax.set_ylabel("z (cm)")
+    if axisym:
+        ax.set_xlabel("r (cm)   [symmetry axis: left edge]")
+        ax.set_ylabel("z (cm)")
+    else:
+        ax.set_xlabel("|x| (cm)" if geometry == "3d" else "x (cm)")
+        ax.set_ylabel("z (cm)" if geometry == "3d" else "y (cm)")
     if title is None:
         tt = "" if time is None else f"t = {float(time):.3g} s, "
         title = f"{tt}{int(inside.sum())} of {int(alive.sum())} particles in the window"
@@ -131,7 +138,8 @@ def plot_particles(positions, charges, velocities=None, *, alive=None, window=No
     return fig, ax
 
 
-def plot_profiles(profiles, *, title: Optional[str] = None):
+def plot_profiles(profiles, *, title: Optional[str] = None,
+                  distance_label: str = "distance from the tip (cm)"):
     """Fig. 4 from a :class:`jaxspark.profiles.RadialProfiles`: three panels against the distance
     from the tip (cm): positive-ion density (cm^-3), ion temperature (K), field strength
     (kV/cm). Points: particle values; line: SPH curve. Returns the figure."""
@@ -162,7 +170,7 @@ def plot_profiles(profiles, *, title: Optional[str] = None):
                 mid = float(np.mean(vals))  # (near-)constant: no round-off wiggles on the axis
                 ax.set_ylim(mid - 0.05 * abs(mid) - 1e-300, mid + 0.05 * abs(mid) + 1e-300)
             ax.ticklabel_format(axis="y", useOffset=False)
-        ax.set_xlabel("distance from the tip (cm)")
+        ax.set_xlabel(distance_label)
         ax.set_ylabel(label)
     axes[0].legend(fontsize=7)
     if title:
@@ -236,7 +244,7 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
         pos2 = d["positions"][:, [0, -1]]
         fig, _ = plot_particles(np.abs(pos2) if d["geometry"] == "3d" else pos2, d["charges"],
                                 d["velocities"][:, [0, -1]], alive=d["alive"],
-                                window=_extent(d), time=d["time"])
+                                window=_extent(d), time=d["time"], geometry=d["geometry"])
     path = os.path.join(os.fspath(out_dir), "fig3_particles.png")
     fig.savefig(path)
     written.append(path)
@@ -244,7 +252,9 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
     prof = tip_profiles(d["positions"], _positive_counts(d), d["temperature"],
                         _field_strength(d), d["h"], alive=d["alive"], species=d["species"],
                         center=center, geometry=d["geometry"])
-    fig = plot_profiles(prof, title=f"radial profiles about the tip, t = {d['time']:.3g} s")
+    about = "the tip" if (d["tip"] is not None and d["geometry"] == "axisym") else "the origin"
+    fig = plot_profiles(prof, title=f"radial profiles about {about}, t = {d['time']:.3g} s",
+                        distance_label=f"distance from {about} (cm)")
     path = os.path.join(os.fspath(out_dir), "fig4_profiles.png")
     fig.savefig(path)
     written.append(path)

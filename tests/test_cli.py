@@ -173,9 +173,14 @@ def run_cli(argv, capsys):
     return code, out, err
 
 
+def is_phase(line: str) -> bool:
+    """A start-up phase line of `jaxspark run` (progress, not part of an error message)."""
+    return line.startswith("jaxspark run: [") and line.rstrip().endswith("]")
+
+
 def assert_usage_error(code, err, *fragments):
     assert code == 2, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+    lines = [ln for ln in err.splitlines() if ln.strip() and not is_phase(ln)]
     assert len(lines) == 1, err  # one line ...
     assert "Traceback" not in err  # ... and no traceback
     for frag in fragments:

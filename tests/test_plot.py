@@ -111,3 +111,16 @@ def test_plot_profiles_panels():
     np.testing.assert_allclose(line.get_ydata(), 30.0, rtol=1e-9)
     temp = [ln for ln in axes[1].lines if ln.get_linestyle() == "-"][0]
     np.testing.assert_allclose(temp.get_ydata(), 400.0, rtol=1e-9)
+
+
+def test_fig3_labels_follow_the_geometry():
+    """A 2-d scene's particle plot names x and y and draws no tip (no symmetry axis, no tip
+    triangle); the axisymmetric one keeps r, z, the axis note and the tip marker."""
+    rng = np.random.default_rng(1)
+    pos = rng.uniform(-0.01, 0.01, (20, 2))
+    q = rng.choice([-1, 1], 20) * 1e-12
+    _, ax = plot.plot_particles(pos, q, window=((-0.01, 0.01), (-0.01, 0.01)), geometry="2d")
+    assert ax.get_xlabel() == "x (cm)" and ax.get_ylabel() == "y (cm)"
+    assert "axis" not in ax.get_xlabel() and not any(l.get_marker() == "^" for l in ax.lines)
+    _, ax = plot.plot_particles(np.abs(pos), q, tip_charge=-1e-8)
+    assert "symmetry axis" in ax.get_xlabel() and any(l.get_marker() == "^" for l in ax.lines)
