@@ -200,7 +200,8 @@ def _charge_density_extremes(positions, charges, h, alive, kinds, center, geomet
 def field_vectors(d: dict):
     """E (N, d) V/m at the particles of a ``jaxspark.readback.run_data`` frame: the stored field if
     the file has one, else the particles' own field (jaxspark.field.electric_field with the
-    run's softening and kernel) plus the external point charge (the step's field)."""
+    run's softening and kernel) plus the external point charge or uniform field (the step's
+    field)."""
     import numpy as np
 
     if d["field"] is not None:
@@ -218,6 +219,8 @@ def field_vectors(d: dict):
 
         unit = point_charge(1.0, d["tip"]["z"], d["tip"]["softening"])
         e = e + d["tip"]["charge"] * np.asarray(unit.field(jnp.asarray(d["positions"]), "axisym"))
+    if d.get("uniform_field") is not None:  # the applied uniform field (e.g. the avalanche's)
+        e = e + np.asarray(d["uniform_field"], dtype=float)[None, :]
     return e
 
 

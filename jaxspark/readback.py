@@ -26,7 +26,8 @@ def resolved_scene(scene_toml: str) -> dict:
 def run_data(traj, frame: int = -1) -> dict[str, Any]:
     """The arrays Fig. 3 / Fig. 4 need from a Trajectory frame (numpy, SI): positions,
     velocities, charges, counts, species, temperature, h, alive, time, geometry, charge
-    numbers, and from the resolved scene the tip (charge, z, softening) and field settings."""
+    numbers, and from the resolved scene the tip (charge, z, softening), the uniform external
+    field (uniform_field: (d,) V/m or None) and field settings."""
     p = traj.particles
     n = traj.n_particles
     get = lambda el, default: (np.asarray(p[el][frame]) if el in p  # noqa: E731
@@ -48,6 +49,9 @@ def run_data(traj, frame: int = -1) -> dict[str, Any]:
         pos = ext.get("position", [0.0, 0.0])
         tip = {"charge": float(ext.get("charge", 0.0)), "z": float(pos[-1]),
                "softening": float(ext.get("softening", 0.0))}
+    uniform = None
+    if ext.get("kind") == "uniform" and ext.get("vector"):
+        uniform = np.asarray(ext["vector"], dtype=float)
     kernel = solver.get("field_kernel", "cubic")
     kernel = None if kernel in ("none", None, "") else kernel
     species_meta = resolved.get("species", [])
@@ -62,6 +66,7 @@ def run_data(traj, frame: int = -1) -> dict[str, Any]:
         "h": get("h", 1e-3).astype(float), "alive": alive,
         "time": float(traj.time[frame]) if traj.n_frames else 0.0,
         "geometry": traj.geometry, "charge_numbers": z_num, "signed": signed, "tip": tip,
+        "uniform_field": uniform,
         "softening": float(solver.get("softening", 0.0)), "kernel": kernel,
         "field": np.asarray(p["field"][frame], dtype=float) if "field" in p else None,
     }

@@ -124,3 +124,19 @@ def test_fig3_labels_follow_the_geometry():
     assert "axis" not in ax.get_xlabel() and not any(l.get_marker() == "^" for l in ax.lines)
     _, ax = plot.plot_particles(np.abs(pos), q, tip_charge=-1e-8)
     assert "symmetry axis" in ax.get_xlabel() and any(l.get_marker() == "^" for l in ax.lines)
+
+
+def test_field_panel_includes_the_uniform_external_field(tmp_path):
+    """A 2-d run in a uniform 50 kV/cm field with zero-charge particles: the field strength the
+    plots and the summary use is the applied 5e6 V/m, not the particles' field alone."""
+    from jaxspark import io as jio
+    from jaxspark.state import make_state
+
+    path = str(tmp_path / "u.h5")
+    pos = np.random.default_rng(2).uniform(-1e-4, 1e-4, (8, 2))
+    toml = ('scene = "x"\n[resolved]\ngeometry = "2d"\n[resolved.external]\nkind = "uniform"\n'
+            'vector = [0.0, 5e6]\n[resolved.solver]\nfield_kernel = "none"\n')
+    with jio.H5MDWriter(path, n_particles=8, geometry="2d", scene_toml=toml) as w:
+        w.append(make_state(pos, np.zeros(8), geometry="2d"))
+    e = plot._field_strength(plot.run_data(jio.read_h5md(path)))
+    np.testing.assert_allclose(e, 5e6, rtol=1e-12)
