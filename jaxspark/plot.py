@@ -23,7 +23,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from . import units
-from .readback import run_data
+from .readback import resolved_scene, run_data
 
 __all__ = [
     "WINDOW_HALF_WIDTH",
@@ -178,27 +178,57 @@ def plot_profiles(profiles, *, title: Optional[str] = None,
     return fig
 
 
-def plot_observables(observables, *, keys: Optional[Sequence[str]] = None):
-    """Time series of scalar observables (a dict name -> TimeSeries or (time, value)), one
-    panel each (at most 6). Returns the figure or None if there is nothing scalar to plot."""
+def plot_observables(observables, *, keys: Optional[Sequence[str]] = None,
+                     titles: Optional[Sequence[str]] = None,
+                     species_names: Optional[Sequence[str]] = None):
+    """Time series of observables (a dict name -> TimeSeries or (time, value)), one panel
+    each (at most 6): ``keys`` in that order (a scene's ``plot_observables``), with ``titles``;
+    without keys, the non-constant scalar series in name order. Per-species series (T, S)
+    get one line per species (labelled with ``species_names``). Returns the figure or None
+    if there is nothing to plot."""
     items = []
-    for name, ts in observables.items():
-        if keys is not None and name not in keys:
+    names = list(keys) if keys is not None else list(observables)
+    for i, name in enumerate(names):
+        if name not in observables:
             continue
+        ts = observables[name]
         t, v = (ts.time, ts.value) if hasattr(ts, "time") else ts
         v = np.asarray(v, dtype=float)
-        if v.ndim == 1 and v.size > 0 and np.all(np.isfinite(v)):
-            items.append((name, np.asarray(t, dtype=float), v, getattr(ts, "unit", None)))
+        if v.size == 0 or v.ndim > 2 or not np.all(np.isfinite(v)):
+            continue
+        if keys is None and (v.ndim != 1 or np.ptp(v) == 0.0):
+            continue  # constant series (dt of a fixed step, a zero ledger) tell nothing
+        title = titles[i] if titles is not None and i < len(titles) else name
+        items.append((name, title, np.asarray(t, dtype=float), v, getattr(ts, "unit", None)))
     items = items[:6]
     if not items:
         return None
     fig = _figure((4.0 * min(len(items), 3), 3.0 * ((len(items) + 2) // 3)))
     axes = np.atleast_1d(fig.subplots((len(items) + 2) // 3, min(len(items), 3))).ravel()
-    for ax, (name, t, v, unit) in zip(axes, items):
-        ax.plot(t, v, "-", lw=1.2)
+    for ax, (name, title, t, v, unit) in zip(axes, items):
+        if v.ndim == 2:
+            for k in range(v.shape[1]):
+                label = species_names[k] if species_names and k < len(species_names) else f"[{k}]"
+                ax.plot(t, v[:, k], "-", lw=1.2, label=label)
+            ax.legend(fontsize=6)
+        else:
+            ax.plot(t, v, "-", lw=1.2)
+        ax.set_title(title, fontsize=9)
         ax.set_xlabel("t (s)")
         ax.set_ylabel(f"{name}" + (f" ({unit})" if unit else ""), fontsize=8)
+    for ax in axes[len(items):]:
+        ax.set_visible(False)
     return fig
+
+
+def _story(traj):
+    """(keys, titles) of the scene's plot_observables from the file's resolved scene, or
+    (None, None) when it names none."""
+    po = resolved_scene(traj.scene_toml).get("plot_observables") or []
+    pairs = [p for p in po if isinstance(p, (list, tuple)) and len(p) == 2]
+    if not pairs:
+        return None, None
+    return [str(p[0]) for p in pairs], [str(p[1]) for p in pairs]
 
 
 def _field_strength(d: dict) -> np.ndarray:
@@ -259,7 +289,9 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
     fig.savefig(path)
     written.append(path)
     if traj.observables:
-        fig = plot_observables(traj.observables)
+        keys, titles = _story(traj)
+        fig = plot_observables(traj.observables, keys=keys, titles=titles,
+                               species_names=traj.species_names)
         if fig is not None:
             path = os.path.join(os.fspath(out_dir), "observables.png")
             fig.savefig(path)
@@ -285,7 +317,9 @@ def _plot_slab_run(traj, d: dict, out_dir) -> list[str]:
     written = [os.path.join(os.fspath(out_dir), "fig3_particles.png")]
     fig.savefig(written[0])
     if traj.observables:
-        fig = plot_observables(traj.observables)
+        keys, titles = _story(traj)
+        fig = plot_observables(traj.observables, keys=keys, titles=titles,
+                               species_names=traj.species_names)
         if fig is not None:
             written.append(os.path.join(os.fspath(out_dir), "observables.png"))
             fig.savefig(written[-1])

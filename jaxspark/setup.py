@@ -32,6 +32,9 @@ class Setup:
     t_end: float = 1e-9
     reference: Optional[Callable] = None
     stop: tuple = ()
+    #: the observables that tell the scene's story, in the order observables.png shows them:
+    #: (observable name, panel title) pairs (units come from the file)
+    plot_observables: tuple = ()
 
     def __post_init__(self):
         t = float(self.t_end)
@@ -56,6 +59,11 @@ class Setup:
             except TypeError as exc:
                 raise _err("Scene.stop", c, f"hashable stop criteria: {exc}") from None
         object.__setattr__(self, "stop", stop)
+        po = tuple(tuple(p) for p in self.plot_observables)
+        if any(len(p) != 2 or not all(isinstance(x, str) for x in p) for p in po):
+            raise _err("Scene.plot_observables", self.plot_observables,
+                       "(observable name, title) pairs of strings")
+        object.__setattr__(self, "plot_observables", po)
 
     def make_stop(self) -> Optional[Callable]:
         """A fresh stop callable for one run from ``stop`` (:func:`jaxspark.stop.any_of`);

@@ -140,3 +140,38 @@ def test_field_panel_includes_the_uniform_external_field(tmp_path):
         w.append(make_state(pos, np.zeros(8), geometry="2d"))
     e = plot._field_strength(plot.run_data(jio.read_h5md(path)))
     np.testing.assert_allclose(e, 5e6, rtol=1e-12)
+
+
+def test_observables_png_shows_the_scenes_story(tmp_path):
+    """observables.png shows the observables the scene names (plot_observables, with titles,
+    in that order; per-species series one line per species), not the first six by name; the
+    built-in leader-tip and avalanche scenes name theirs (power, loss, mean velocity / counts)."""
+    from jaxspark import io as jio
+    from jaxspark.scene import Scene
+    from jaxspark.setup import Setup
+
+    assert Setup(plot_observables=[["power", "P"]]).plot_observables == (("power", "P"),)
+    with pytest.raises(ValueError, match="plot_observables"):
+        Setup(plot_observables=(("power",),))
+    src = open(os.path.join(os.path.dirname(__file__), "..", "jaxspark", "scenes",
+                            "leader_tip.py")).read()
+    assert all(k in src for k in ('("power"', '("collisional_loss"', '("mean_velocity"'))
+    obs = {"dt": ([0, 1, 2], [1.0, 1.0, 1.0]), "power": ([0, 1, 2], [1.0, 2.0, 3.0]),
+           "counts": ([0, 1, 2], [[1.0, 2.0], [2.0, 3.0], [3.0, 5.0]]),
+           "ledger_count_energy": ([0, 1, 2], [0.0, 0.0, 0.0])}
+    fig = plot.plot_observables(obs, keys=["counts", "power"], titles=["particles", "power"],
+                                species_names=["e", "ion"])
+    shown = [ax for ax in fig.axes if ax.get_visible()]
+    assert [ax.get_title() for ax in shown] == ["particles", "power"]
+    assert [l.get_label() for l in shown[0].lines] == ["e", "ion"]
+    fig = plot.plot_observables(obs)  # no story: constant and zero series left out
+    assert [ax.get_ylabel() for ax in fig.axes if ax.get_visible()] == ["power"]
+    toml = ('scene = "x"\n[resolved]\nplot_observables = [["power", "power drawn"]]\n')
+    path = str(tmp_path / "o.h5")
+    from jaxspark.state import make_state
+
+    with jio.H5MDWriter(path, n_particles=1, geometry="3d", scene_toml=toml) as w:
+        w.append(make_state(np.zeros((1, 3)), np.ones(1)))
+        w.append_observable_series({"power": [1.0, 2.0], "dt": [1.0, 1.0]}, step=[1, 2],
+                                   time=[1e-9, 2e-9])
+    assert plot._story(jio.read_h5md(path)) == (["power"], ["power drawn"])

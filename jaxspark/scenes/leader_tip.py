@@ -700,6 +700,12 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
         t_end=float(t_end),
         seed=int(seed),
         stop=(steady,),
+        plot_observables=(("power", "power drawn from the field"),
+                          ("collisional_loss", "power lost to the gas"),
+                          ("mean_velocity", "mean particle velocity"),
+                          ("n_alive", "model particles alive"),
+                          ("net_charge", "net charge in the domain"),
+                          ("dt", "time step")),
         description=("Tip of a negative leader in dry air (1 atm, 300 K), axisymmetric 20 cm box; "
                      f"tip U = {physics.tip_potential:.3g} V, Q_c = {fit.charge:.4g} C fitted to "
                      f"the avalanche-zone field; {n} {model} particles."),

@@ -379,6 +379,10 @@ def avalanche(*, field: float = ML_50KV_FIELD, n_per_axis: int = 16, size: float
                       chemistry_substeps=chemistry_substeps, chemistry_coupling=coupling),
         t_end=t_end, observe_every=5, chunk_steps=50, seed=seed,
         reference=AvalancheReference(field, N, totals0),
+        plot_observables=(("counts", "particles of each species"),
+                          ("chemistry_counts", "created by ionisation / attachment"),
+                          ("charge", "charge of each species"),
+                          ("n_alive", "model particles alive")),
         description="Electron avalanche, uniform field, Morrow-Lowke ionisation + attachment.",
     )
 
