@@ -452,7 +452,10 @@ def _balance_last_steps(lim, remaining, halve=True):
     others = jnp.min(jnp.stack([lim[k] for k in names]))
     stretch = remaining <= others * (1.0 + LAST_STEP_STRETCH)
     halve = (~stretch) & (remaining < 2.0 * others) & halve
-    above = jnp.nextafter(remaining, jnp.inf)  # so the t_end entry binds that step
+    # one ulp above the remainder, so the t_end entry binds that step (the ulp carries no
+    # derivative: nextafter has none, d above / d remaining = 1)
+    r0 = jax.lax.stop_gradient(remaining)
+    above = remaining + (jnp.nextafter(r0, jnp.inf) - r0)
     out = {k: jnp.where(stretch & (lim[k] <= remaining), above, lim[k]) for k in names}
     out["t_end"] = jnp.where(halve, 0.5 * remaining, remaining)
     return jnp.stack([out[k] for k in LIMITERS])

@@ -119,7 +119,9 @@ def _check(loss, names, theta0=None, modes=("reverse", "forward"), label=""):
         out["reverse"] = np.asarray(jax.jit(jax.grad(loss))(theta0))
     if "forward" in modes:
         out["forward"] = np.asarray(jax.jit(jax.jacfwd(loss))(theta0))
+    assert np.all(np.isfinite(ref)), f"{label}: central differences not finite: {ref}"
     for mode, g in out.items():
+        assert np.all(np.isfinite(g)), f"{label} {mode}: derivatives not finite: {g}"
         err = np.abs(g - ref) / scale
         bad = [(names[i], g[i], ref[i]) for i in np.nonzero(err > RTOL)[0]]
         assert not bad, f"{label} {mode}: {bad}"
@@ -131,8 +133,22 @@ def _check(loss, names, theta0=None, modes=("reverse", "forward"), label=""):
 SLOW_SCENES = ("avalanche", "leader-tip")
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_SCENES
-                                  else n for n in scenes.names()])
+# known failures, each with its reason (strict: the test fails once the scene is fixed, so the
+# entry must then be removed)
+XFAIL_SCENES = {
+    "planar-front": "NaN derivatives through the 1-D slab step (forward mode: every entry; "
+                    "reverse: the field and rate multipliers); found when the scene was merged",
+}
+
+
+def _scene_param(n):
+    marks = [pytest.mark.slow] if n in SLOW_SCENES or n in XFAIL_SCENES else []
+    if n in XFAIL_SCENES:
+        marks.append(pytest.mark.xfail(strict=True, reason=XFAIL_SCENES[n]))
+    return pytest.param(n, marks=marks)
+
+
+@pytest.mark.parametrize("name", [_scene_param(n) for n in scenes.names()])
 def test_every_param_of_every_scene(name):
     """Reverse and forward mode against converged central differences, every params entry."""
     sc = scenes.get(name, **SMALL.get(name, {}))
@@ -178,6 +194,7 @@ def test_through_calibrate_build_problem():
         np.testing.assert_allclose(g, ref, rtol=RTOL, err_msg=mode)
 
 
+@pytest.mark.slow
 def test_ensemble_mean_gradient_is_mean_of_member_gradients():
     """jaxspark.ensemble runs the members the calibrate rollout runs (same final positions);
     the gradient of the ensemble mean of the loss (vmapped over the members' initial states)

@@ -508,7 +508,7 @@ def test_bad_input():
     with pytest.raises(ValueError, match=r"positions: expected shape \(N, 2\)"):
         sph.density(x, 0.2, p, geometry="axisym")
     with pytest.raises(ValueError, match="geometry: unknown value"):
-        sph.density(x, 0.2, p, geometry="1d")
+        sph.density(x, 0.2, p, geometry="4d")
     with pytest.raises(ValueError, match="kernel: unknown value"):
         sph.density(x, 0.2, p, kernel="gaussian")
     bad = x.copy()
