@@ -473,6 +473,17 @@ def _dtype(positions):
 # ------------------------------------------------------------------------------------------------
 # public API
 # ------------------------------------------------------------------------------------------------
+def _at_particles(positions, charges, boundary, mesh, kernel, h, h_max, mask, geometry):
+    """(potential (N,), field (N, d)) at the particles themselves (targets = sources)."""
+    _check_geometry_arg(geometry, boundary)
+    layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
+    dt = _dtype(positions)
+    pos = jnp.asarray(positions, dt)
+    hh = jnp.asarray(h, dt)
+    return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
+                         widths=widths, twidths=widths, bilinear=False, same=True)
+
+
 def electric_field(positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
                    h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
     """Field at each particle, E (N, 2) [V/m], from the particles' charge and the electrodes.
@@ -484,26 +495,14 @@ def electric_field(positions, charges, *, boundary: Boundary, mesh, kernel: str 
     space, only its images in the walls do. h_max: static bound on h (needed when h is traced).
     mask (N,) bool: dead particles carry no charge. Works under jit / vmap / grad.
     """
-    _check_geometry_arg(geometry, boundary)
-    layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
-    dt = _dtype(positions)
-    pos = jnp.asarray(positions, dt)
-    hh = jnp.asarray(h, dt)
-    return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
-                         widths=widths, twidths=widths, bilinear=False, same=True)[1]
+    return _at_particles(positions, charges, boundary, mesh, kernel, h, h_max, mask, geometry)[1]
 
 
 def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
                        h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
     """Potential at each particle (N,) [V]: the kernel-weighted mesh potential (own charge and
     electrodes included; see ``electric_field``)."""
-    _check_geometry_arg(geometry, boundary)
-    layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
-    dt = _dtype(positions)
-    pos = jnp.asarray(positions, dt)
-    hh = jnp.asarray(h, dt)
-    return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
-                         widths=widths, twidths=widths, bilinear=False, same=True)[0]
+    return _at_particles(positions, charges, boundary, mesh, kernel, h, h_max, mask, geometry)[0]
 
 
 def _targets_args(targets, positions, layout, kname, h, target_h, h_max):
