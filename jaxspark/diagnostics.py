@@ -200,19 +200,22 @@ def _charge_density_extremes(positions, charges, h, alive, kinds, center, geomet
 def field_vectors(d: dict):
     """E (N, d) V/m at the particles of a ``jaxspark.readback.run_data`` frame: the stored field if
     the file has one, else the particles' own field (jaxspark.field.electric_field with the
-    run's softening and kernel) plus the external point charge or uniform field (the step's
-    field)."""
+    run's softening and kernel; zero in a scene without space charge) plus the external point
+    charge or uniform field (the step's field)."""
     import numpy as np
 
     if d["field"] is not None:
         return np.asarray(d["field"], dtype=float)
     from .field import electric_field
 
-    e = np.asarray(electric_field(jnp.asarray(d["positions"]), jnp.asarray(d["charges"]),
-                                  geometry=d["geometry"], softening=d["softening"],
-                                  kernel=d["kernel"],
-                                  h=None if d["kernel"] is None else jnp.asarray(d["h"]),
-                                  mask=jnp.asarray(d["alive"])), dtype=float)
+    if not d.get("space_charge", True):
+        e = np.zeros(np.shape(d["positions"]), dtype=float)
+    else:
+        e = np.asarray(electric_field(jnp.asarray(d["positions"]), jnp.asarray(d["charges"]),
+                                      geometry=d["geometry"], softening=d["softening"],
+                                      kernel=d["kernel"],
+                                      h=None if d["kernel"] is None else jnp.asarray(d["h"]),
+                                      mask=jnp.asarray(d["alive"])), dtype=float)
     if d["tip"] is not None and d["geometry"] == "axisym":
         # the external point charge as the step applies it (jaxspark.field.external)
         from .field.external import point_charge

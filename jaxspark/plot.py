@@ -139,29 +139,58 @@ def plot_particles(positions, charges, velocities=None, *, alive=None, window=No
 
 
 def plot_profiles(profiles, *, title: Optional[str] = None,
-                  distance_label: str = "distance from the tip (cm)"):
+                  distance_label: str = "distance from the tip (cm)", negative=None,
+                  references: Sequence = (), h=None):
     """Fig. 4 from a :class:`jaxspark.profiles.RadialProfiles`: three panels against the distance
-    from the tip (cm): positive-ion density (cm^-3), ion temperature (K), field strength
-    (kV/cm). Points: particle values; line: SPH curve. Returns the figure."""
-    fig = _figure((11.0, 3.6))
+    from the tip (cm): charge-carrier density (cm^-3), ion temperature (K), field strength
+    (kV/cm). Points: particle values; line: SPH curve. Returns the figure.
+
+    The two estimates differ by construction: a point is one particle's own amount over its own
+    SPH volume, m_k N_k; the line is the kernel sum over all particles, sum_j m_j <W>(s; s_j,
+    h_j). They agree where neighbouring particles carry similar amounts and part where the
+    amounts change between neighbours faster than the kernel resolves (the line is the
+    smoothed field, the points scatter about it); the figure says so in a footnote.
+
+    negative: optional (curve (G,), particle values (N,), mask (N,)) in m^-3 of the negative
+    carriers (negative species, or the negative part of a net count), drawn in blue beside the
+    positive ions. references: (quantity, value, label) triples (a scene's
+    ``plot_references``): "distance" [m] -> a vertical line on every panel, "field"
+    [V/m] -> a dashed horizontal line on the field panel. h: the particles' smoothing lengths
+    [m] (optional): the footnote states their range, the scale the SPH line is smoothed over.
+    """
+    fig = _figure((11.0, 3.9))
     axes = fig.subplots(1, 3)
     cm = 1.0 / units.CM
     s = np.asarray(profiles.radius) * cm
     sk = np.asarray(profiles.particle_radius) * cm
     ions = np.asarray(profiles.ion_mask, bool)
     panels = [
-        ("positive-ion density (cm$^{-3}$)", np.asarray(profiles.positive_density) * units.CM**3,
+        ("carrier density (cm$^{-3}$)", np.asarray(profiles.positive_density) * units.CM**3,
          np.asarray(profiles.particle_positive_density) * units.CM**3, ions, True),
         ("ion temperature (K)", np.asarray(profiles.ion_temperature),
          np.asarray(profiles.particle_temperature), ions, False),
         ("field strength (kV/cm)", np.asarray(profiles.field_strength) * 1e-5,
          np.asarray(profiles.particle_field) * 1e-5, np.ones(sk.shape, bool), True),
     ]
-    for ax, (label, curve, pts, sel, logy) in zip(axes, panels):
+    for i, (ax, (label, curve, pts, sel, logy)) in enumerate(zip(axes, panels)):
         ok = sel & np.isfinite(pts) & ((pts > 0) if logy else True)
-        ax.plot(sk[ok], pts[ok], "o", ms=3, color="tab:gray", alpha=0.7, label="particles")
+        name = "positive ions" if i == 0 else ""
+        ax.plot(sk[ok], pts[ok], "o", ms=3, color="tab:gray", alpha=0.7,
+                label=f"{name} (particles)" if name else "particles")
         good = np.isfinite(curve) & ((curve > 0) if logy else True)
-        ax.plot(s[good], curve[good], "-", color="tab:red", lw=1.5, label="SPH")
+        ax.plot(s[good], curve[good], "-", color="tab:red", lw=1.5,
+                label=f"{name} (SPH)" if name else "SPH")
+        if i == 0 and negative is not None:
+            n_curve, n_pts, n_sel = (np.asarray(x) for x in negative)
+            n_curve = n_curve * units.CM**3
+            n_pts = n_pts * units.CM**3
+            nok = np.asarray(n_sel, bool) & np.isfinite(n_pts) & (n_pts > 0)
+            ngood = np.isfinite(n_curve) & (n_curve > 0)
+            if np.any(nok) or np.any(ngood):
+                ax.plot(sk[nok], n_pts[nok], "s", ms=2.5, color="tab:blue", alpha=0.6,
+                        label="negative carriers (particles)")
+                ax.plot(s[ngood], n_curve[ngood], "--", color="tab:blue", lw=1.2,
+                        label="negative carriers (SPH)")
         if logy and (np.any(good) or np.any(ok)):
             ax.set_yscale("log")
         elif not logy:
@@ -170,9 +199,26 @@ def plot_profiles(profiles, *, title: Optional[str] = None,
                 mid = float(np.mean(vals))  # (near-)constant: no round-off wiggles on the axis
                 ax.set_ylim(mid - 0.05 * abs(mid) - 1e-300, mid + 0.05 * abs(mid) + 1e-300)
             ax.ticklabel_format(axis="y", useOffset=False)
+        styles = iter((":", "-.", (0, (1, 3)), (0, (5, 2, 1, 2))) * 4)
+        for quantity, value, ref_label in references:
+            if quantity == "distance":
+                ax.axvline(float(value) * cm, color="k", ls=next(styles), lw=1.0,
+                           label=ref_label if i == 0 else None)
+            elif quantity == "field" and i == 2:
+                ax.axhline(float(value) * 1e-5, color="tab:green", ls="--", lw=1.0,
+                           label=ref_label)
         ax.set_xlabel(distance_label)
         ax.set_ylabel(label)
-    axes[0].legend(fontsize=7)
+    axes[0].legend(fontsize=6)
+    if any(q == "field" for q, _, _ in references):
+        axes[2].legend(fontsize=6)
+    note = ("points: a particle's own amount over its SPH volume (m_k N_k); lines: the SPH "
+            "kernel sum over all particles, smoothed over their h")
+    if h is not None and np.size(h):
+        hh = np.asarray(h, float)
+        note += f" (h = {hh.min() * cm:.2g}-{hh.max() * cm:.2g} cm here)"
+    note += ": the two part where amounts change between neighbours on scales below h"
+    fig.text(0.005, 0.005, note, fontsize=6, color="0.35")
     if title:
         fig.suptitle(title, fontsize=9)
     return fig
@@ -240,6 +286,53 @@ def _field_strength(d: dict) -> np.ndarray:
     return np.sqrt(np.sum(e * e, axis=1))
 
 
+def _negative_counts(d: dict) -> np.ndarray:
+    """Negative carriers per particle (>= 0): counts of negative species (electrons, negative
+    ions); for a signed (net-charge) species, the negative part of the net count."""
+    z = d["charge_numbers"][d["species"]]
+    signed = np.asarray(d["signed"], bool)[d["species"]] if len(d["signed"]) else np.zeros(z.shape, bool)
+    c = d["counts"]
+    neg = np.where(signed, np.maximum(-c * np.sign(z), 0.0), np.where(z < 0, np.abs(c), 0.0))
+    return np.where(d["alive"], neg, 0.0)
+
+
+def _negative_profile(d: dict, prof):
+    """(SPH curve, particle values, mask) [m^-3] of the negative carriers on the grid of ``prof``
+    (None when the frame has none)."""
+    import jax.numpy as jnp
+
+    from .profiles import density_profile, particle_density
+
+    jnp_asarray = jnp.asarray
+    nc = _negative_counts(d)
+    if not np.any(nc > 0):
+        return None
+    s_k = np.asarray(prof.particle_radius)
+    h = np.asarray(d["h"], float)
+    curve = density_profile(jnp_asarray(prof.radius), jnp_asarray(s_k), jnp_asarray(nc),
+                            jnp_asarray(h), mask=jnp_asarray(d["alive"]))
+    pts = np.zeros_like(nc)
+    sp = np.asarray(d["species"])
+    for k in np.unique(sp[nc > 0]):  # the paper's N_ik: volumes from the particle's own species
+        sel = (sp == k) & np.asarray(d["alive"], bool)
+        pts = pts + np.asarray(particle_density(jnp_asarray(s_k), jnp_asarray(nc), jnp_asarray(h),
+                                                mask=jnp_asarray(sel)))
+    return np.asarray(curve), pts, nc > 0
+
+
+def _references(traj) -> tuple:
+    """The scene's plot_references from the file's resolved scene: ((quantity, value, label), ...)."""
+    refs = resolved_scene(traj.scene_toml).get("plot_references") or []
+    out = []
+    for p in refs:
+        if isinstance(p, (list, tuple)) and len(p) == 3:
+            try:
+                out.append((str(p[0]), float(p[1]), str(p[2])))
+            except (TypeError, ValueError):
+                continue
+    return tuple(out)
+
+
 def _positive_counts(d: dict) -> np.ndarray:
     """Positive ions per particle: counts of positive species; for a signed (net-charge)
     species, the positive part of the net count."""
@@ -284,7 +377,9 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
                         center=center, geometry=d["geometry"])
     about = "the tip" if (d["tip"] is not None and d["geometry"] == "axisym") else "the origin"
     fig = plot_profiles(prof, title=f"radial profiles about {about}, t = {d['time']:.3g} s",
-                        distance_label=f"distance from {about} (cm)")
+                        distance_label=f"distance from {about} (cm)",
+                        negative=_negative_profile(d, prof), references=_references(traj),
+                        h=np.asarray(d["h"])[np.asarray(d["alive"], bool)])
     path = os.path.join(os.fspath(out_dir), "fig4_profiles.png")
     fig.savefig(path)
     written.append(path)
@@ -301,11 +396,10 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
 
 def _plot_slab_run(traj, d: dict, out_dir) -> list[str]:
     """geometry "1d": counts per sheet (m^-2) of every species against x, and the observables."""
-    import matplotlib.pyplot as plt
-
     x = np.asarray(d["positions"], float)[:, 0]
     c = np.abs(np.asarray(d["counts"], float))
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = _figure((7.0, 4.0))
+    ax = fig.subplots()
     for s in np.unique(d["species"]):
         m = d["alive"] & (d["species"] == s) & (c > 0)
         o = np.argsort(x[m])

@@ -27,7 +27,8 @@ def run_data(traj, frame: int = -1) -> dict[str, Any]:
     """The arrays Fig. 3 / Fig. 4 need from a Trajectory frame (numpy, SI): positions,
     velocities, charges, counts, species, temperature, h, alive, time, geometry, charge
     numbers, and from the resolved scene the tip (charge, z, softening), the uniform external
-    field (uniform_field: (d,) V/m or None) and field settings."""
+    field (uniform_field: (d,) V/m or None), whether the particles' own field acts
+    (space_charge) and field settings."""
     p = traj.particles
     n = traj.n_particles
     get = lambda el, default: (np.asarray(p[el][frame]) if el in p  # noqa: E731
@@ -66,7 +67,7 @@ def run_data(traj, frame: int = -1) -> dict[str, Any]:
         "h": get("h", 1e-3).astype(float), "alive": alive,
         "time": float(traj.time[frame]) if traj.n_frames else 0.0,
         "geometry": traj.geometry, "charge_numbers": z_num, "signed": signed, "tip": tip,
-        "uniform_field": uniform,
+        "uniform_field": uniform, "space_charge": bool(resolved.get("space_charge", True)),
         "softening": float(solver.get("softening", 0.0)), "kernel": kernel,
         "field": np.asarray(p["field"][frame], dtype=float) if "field" in p else None,
     }

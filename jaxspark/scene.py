@@ -415,13 +415,15 @@ class Scene:
                  observe_every: int = 10, chunk_steps: int = 100, seed: Optional[int] = None,
                  reference: Optional[Callable] = None, description: str = "", *,
                  setup: Optional[Setup] = None, stop: Optional[tuple] = None,
-                 observers: tuple = (), plot_observables: Optional[tuple] = None):
+                 observers: tuple = (), plot_observables: Optional[tuple] = None,
+                 plot_references: Optional[tuple] = None):
         if setup is None:
             setup = Setup()
         elif not isinstance(setup, Setup):
             raise _err("Scene.setup", setup, "a jaxspark.setup.Setup")
         given = {"initial": initial, "seed": seed, "t_end": t_end, "reference": reference,
-                 "stop": stop, "plot_observables": plot_observables}
+                 "stop": stop, "plot_observables": plot_observables,
+                 "plot_references": plot_references}
         given = {k: v for k, v in given.items() if v is not None}
         if given:
             setup = dataclasses.replace(setup, **given)
@@ -452,6 +454,10 @@ class Scene:
     @property
     def plot_observables(self) -> tuple:
         return self.setup.plot_observables
+
+    @property
+    def plot_references(self) -> tuple:
+        return self.setup.plot_references
 
     @property
     def reference(self) -> Optional[Callable]:
@@ -737,5 +743,6 @@ class Scene:
 
         order = ("name", "geometry", "domain", "species", "initial", "gas", "external",
                  "space_charge", "energy", "chemistry", "solver", "t_end", "observe_every",
-                 "chunk_steps", "seed", "reference", "description", "stop", "plot_observables")
+                 "chunk_steps", "seed", "reference", "description", "stop", "plot_observables",
+                 "plot_references")
         return {"type": type(self).__qualname__, **{k: conv(getattr(self, k)) for k in order}}

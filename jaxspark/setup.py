@@ -17,7 +17,10 @@ from typing import Callable, Optional
 
 from ._checks import err as _err
 
-__all__ = ["Setup"]
+__all__ = ["Setup", "REFERENCE_QUANTITIES"]
+
+#: what a plot reference line marks: a distance [m] or a field strength [V/m]
+REFERENCE_QUANTITIES = ("distance", "field")
 
 
 @dataclass(frozen=True)
@@ -35,6 +38,10 @@ class Setup:
     #: the observables that tell the scene's story, in the order observables.png shows them:
     #: (observable name, panel title) pairs (units come from the file)
     plot_observables: tuple = ()
+    #: reference lines of the profile figure (Fig. 4): (quantity, value, label) triples with
+    #: quantity "distance" [m] (a vertical line on every panel) or "field" [V/m] (a horizontal
+    #: line on the field panel), e.g. the tip radius and the breakdown field
+    plot_references: tuple = ()
 
     def __post_init__(self):
         t = float(self.t_end)
@@ -64,6 +71,16 @@ class Setup:
             raise _err("Scene.plot_observables", self.plot_observables,
                        "(observable name, title) pairs of strings")
         object.__setattr__(self, "plot_observables", po)
+        refs = tuple(tuple(p) for p in self.plot_references)
+        for p in refs:
+            ok = (len(p) == 3 and p[0] in REFERENCE_QUANTITIES and isinstance(p[2], str)
+                  and isinstance(p[1], (int, float)) and math.isfinite(float(p[1])))
+            if not ok:
+                raise _err("Scene.plot_references", self.plot_references,
+                           "(quantity, value, label) triples with quantity 'distance' [m] or "
+                           "'field' [V/m] and a finite value")
+        object.__setattr__(self, "plot_references",
+                           tuple((q, float(v), lab) for q, v, lab in refs))
 
     def make_stop(self) -> Optional[Callable]:
         """A fresh stop callable for one run from ``stop`` (:func:`jaxspark.stop.any_of`);

@@ -175,3 +175,66 @@ def test_observables_png_shows_the_scenes_story(tmp_path):
         w.append_observable_series({"power": [1.0, 2.0], "dt": [1.0, 1.0]}, step=[1, 2],
                                    time=[1e-9, 2e-9])
     assert plot._story(jio.read_h5md(path)) == (["power"], ["power drawn"])
+
+
+def test_fig4_reference_lines_negative_carriers_and_footnote(tmp_path):
+    """Fig. 4 draws the scene's reference lines (the leader tip's tip radius a = U / E_max,
+    ionisation-zone edge and breakdown field; the avalanche's applied field), the negative
+    carriers of a net-charge state beside the positive ions, and a footnote that says what the
+    points and the line are."""
+    from jaxspark.setup import Setup
+
+    with pytest.raises(ValueError, match="plot_references"):
+        Setup(plot_references=(("height", 1.0, "x"),))
+    with pytest.raises(ValueError, match="plot_references"):
+        Setup(plot_references=(("field", float("nan"), "x"),))
+    path = str(tmp_path / "run.h5")
+    scene, state = _write_run(path)
+    refs = dict((lab, (q, v)) for q, v, lab in scene.plot_references)
+    # the tip sphere of the scene's defaults: a = U / E_max = 1e5 V / 1.5e7 V/m
+    assert refs["tip radius a"] == ("distance", pytest.approx(1e5 / 1.5e7, rel=1e-12))
+    assert refs["breakdown field E_k"][0] == "field"
+    assert 2.0e6 < refs["breakdown field E_k"][1] < 3.5e6  # air at 1 atm: ~26-30 kV/cm
+    from jaxspark import io as jio
+
+    traj = jio.read_h5md(path)
+    assert plot._references(traj) == tuple((q, pytest.approx(v), lab)
+                                           for q, v, lab in scene.plot_references)
+    d = plot.run_data(traj)
+    neg = plot._negative_counts(d)
+    c = np.asarray(state.counts)
+    np.testing.assert_allclose(neg, np.where(c < 0, -c, 0.0) * np.asarray(state.alive))
+    plot.plot_run(path, tmp_path / "figs")
+    from jaxspark.profiles import tip_profiles
+
+    prof = tip_profiles(d["positions"], plot._positive_counts(d), d["temperature"],
+                        np.full(46, 3e6), d["h"], species=d["species"])
+    fig = plot.plot_profiles(prof, negative=plot._negative_profile(d, prof),
+                             references=scene.plot_references, h=d["h"])
+    ax_n, _, ax_e = fig.axes
+    labels = [ln.get_label() for ln in ax_n.lines]
+    assert "negative carriers (SPH)" in labels and "positive ions (SPH)" in labels
+    a_cm = 1e5 / 1.5e7 / units.CM
+    vlines = [ln for ln in ax_n.lines if ln.get_label() == "tip radius a"]
+    assert len(vlines) == 1 and np.allclose(vlines[0].get_xdata(), a_cm)
+    hline = [ln for ln in ax_e.lines if ln.get_label() == "breakdown field E_k"][0]
+    np.testing.assert_allclose(hline.get_ydata(), refs["breakdown field E_k"][1] * 1e-5)
+    note = " ".join(t.get_text() for t in fig.texts)
+    assert "m_k N_k" in note and "h =" in note
+
+
+def test_field_panel_leaves_out_the_particles_field_without_space_charge(tmp_path):
+    """A scene with space_charge = false (the avalanche): the particles' own field does not act
+    in the step, so the plotted |E| is the applied field alone even with charged particles."""
+    from jaxspark import io as jio
+    from jaxspark.state import make_state
+
+    path = str(tmp_path / "u.h5")
+    pos = np.random.default_rng(3).uniform(-1e-4, 1e-4, (8, 2))
+    toml = ('scene = "x"\n[resolved]\ngeometry = "2d"\nspace_charge = false\n'
+            '[resolved.external]\nkind = "uniform"\nvector = [0.0, 5e6]\n'
+            '[resolved.solver]\nfield_kernel = "none"\n')
+    with jio.H5MDWriter(path, n_particles=8, geometry="2d", scene_toml=toml) as w:
+        w.append(make_state(pos, np.full(8, 1e-12), geometry="2d"))
+    e = plot._field_strength(plot.run_data(jio.read_h5md(path)))
+    np.testing.assert_allclose(e, 5e6, rtol=1e-12)

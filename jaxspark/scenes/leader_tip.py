@@ -706,6 +706,9 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
                           ("n_alive", "model particles alive"),
                           ("net_charge", "net charge in the domain"),
                           ("dt", "time step")),
+        plot_references=(("distance", float(zone.tip_radius), "tip radius a"),
+                         ("distance", float(zone.r_edge), "ionisation-zone edge"),
+                         ("field", float(zone.breakdown), "breakdown field E_k")),
         description=("Tip of a negative leader in dry air (1 atm, 300 K), axisymmetric 20 cm box; "
                      f"tip U = {physics.tip_potential:.3g} V, Q_c = {fit.charge:.4g} C fitted to "
                      f"the avalanche-zone field; {n} {model} particles."),

@@ -383,6 +383,7 @@ def avalanche(*, field: float = ML_50KV_FIELD, n_per_axis: int = 16, size: float
                           ("chemistry_counts", "created by ionisation / attachment"),
                           ("charge", "charge of each species"),
                           ("n_alive", "model particles alive")),
+        plot_references=(("field", float(field), "applied field"),),
         description="Electron avalanche, uniform field, Morrow-Lowke ionisation + attachment.",
     )
 
