@@ -859,7 +859,19 @@ def _join_negative_numbers(argv: Sequence[str]) -> list:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Entry point of the ``jaxspark`` console script; returns the exit code."""
+    """Entry point of the ``jaxspark`` console script; returns the exit code. Called with
+    ``argv=None`` (the process's own command line), an interrupted command ends the process
+    at once with its exit code (130 / 143) after flushing: an interrupt inside XLA compilation
+    can leave compiler threads that crash the interpreter's normal shutdown."""
+    code = _main(argv)
+    if argv is None and code in (128 + int(signal.SIGINT), 128 + int(signal.SIGTERM)):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _main(argv: Optional[Sequence[str]]) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(_join_negative_numbers(sys.argv[1:] if argv is None else argv))
