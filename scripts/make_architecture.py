@@ -28,10 +28,10 @@ OUTPUT = os.path.join(ROOT, "docs", "architecture.md")
 LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
     ("core", "units, geometry, kernels, the particle state, input checks",
      ("jaxspark._version", "jaxspark._checks", "jaxspark.units", "jaxspark.geometry", "jaxspark.kernels",
-      "jaxspark.validate", "jaxspark.observables", "jaxspark.state")),
+      "jaxspark.validate", "jaxspark.observables", "jaxspark.state", "jaxspark.capacity")),
     ("numerics", "SPH sums, neighbour lists, radial profiles, the electric field",
      ("jaxspark.sph", "jaxspark.sph_engine", "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
-      "jaxspark.field.*")),
+      "jaxspark.field.*", "jaxspark.refine")),
     ("physics", "transport coefficients, chemistry",
      ("jaxspark.transport", "jaxspark.chemistry", "jaxspark.chemistry.*")),
     ("scene", "what a run compiles (Scene) and how it starts and ends (Setup, stop criteria)",
