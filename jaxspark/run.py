@@ -162,6 +162,16 @@ def _field_overflowed(carry) -> bool:
         return False
 
 
+def _capacity_overflowed(carry) -> bool:
+    f = carry.get("capacity_overflow") if isinstance(carry, dict) else None
+    if f is None:
+        return False
+    try:
+        return bool(f)
+    except jax.errors.ConcretizationTypeError:  # traced by grad: primal not available
+        return False
+
+
 def grow_tree_capacity(scene: Scene, state: State) -> Scene:
     """``scene`` with Solver.tree_capacity enlarged after an overflow: at least what the tree
     needs at ``state`` (a concrete evaluation grows its lists until they fit), and twice the
@@ -205,6 +215,11 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         state = scene.initial_state()
     elif int(state.step) == 0:
         scene.check_state(state)
+    refinement = scene.solver.refinement
+    if refinement is not None and int(state.step) == 0:
+        from .refine import check_start
+
+        check_start(refinement, state, scene.geometry)
     if carry is None:
         carry = _compiled_init_carry(scene.without_setup())(state)
     chunk_steps = int(chunk_steps or scene.chunk_steps)
@@ -224,6 +239,19 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         tries = 0
         while True:
             (new, nbrs_new, carry_new), obs = fn(state, dyn_params, nbrs, carry, t_stop, step_stop)
+            if _capacity_overflowed(carry_new):
+                tries += 1
+                if tries > max_reallocations:
+                    raise RuntimeError(f"refinement still lacks free slots after {tries} "
+                                       f"enlargements (step {int(state.step)})")
+                from .refine import grown_state
+
+                state = grown_state(refinement, state)
+                nbrs = stepper.neighbors(state)
+                _log.info("refinement ran out of free slots in the chunk from step %d: state "
+                          "grown to %d slots, chunk recomputed", int(state.step),
+                          state.positions.shape[0])
+                continue
             if _field_overflowed(carry_new):
                 tries += 1
                 if tries > max_reallocations:

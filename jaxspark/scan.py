@@ -72,6 +72,7 @@ def init_carry(scene: Scene, state: State) -> dict:
                  fault_time=jnp.zeros((), state.positions.dtype))
     carry["charge0"] = dg.total_charge(scene, state)
     carry["field_overflow"] = jnp.asarray(False)
+    carry["capacity_overflow"] = jnp.asarray(False)
     return carry
 
 
@@ -167,7 +168,11 @@ def _guard(state, new, info, carry, step_stop, faults: bool):
         ovf = jax.lax.stop_gradient(jnp.asarray(info.field_overflow) & run)
         if "field_overflow" in carry:
             carry["field_overflow"] = carry["field_overflow"] | ovf
-        bad = bad | ovf
+        # a refinement pass without enough free slots: the driver grows the state and recomputes
+        cov = jax.lax.stop_gradient(jnp.asarray(info.capacity_overflow) & run)
+        if "capacity_overflow" in carry:
+            carry["capacity_overflow"] = carry["capacity_overflow"] | cov
+        bad = bad | ovf | cov
         carry["fault_step"] = jnp.where(bad, state.step.astype(jnp.int32), carry["fault_step"])
         carry["fault_quantity"] = jnp.where(bad, q, carry["fault_quantity"])
         carry["fault_particle"] = jnp.where(bad, p, carry["fault_particle"])

@@ -296,6 +296,8 @@ class Solver:
     dt_max: an upper bound [s]; safety: :class:`Safety`; tree_capacity: static interaction-list
     sizes of the tree field (a ``jaxspark.field.tree.TreeCapacity``; None: the default for
     theta). The driver grows it automatically when a chunk's tree lists overflow.
+    refinement: None or a :class:`jaxspark.refine.Refinement` (adaptive splitting / merging of
+    particles every ``refinement.every`` steps; the driver grows the state's spare slots).
     """
 
     field_method: str = "direct"
@@ -321,8 +323,14 @@ class Solver:
     dt_max: float = math.inf
     safety: Safety = field(default_factory=Safety)
     tree_capacity: Optional[Any] = None
+    refinement: Optional[Any] = None
 
     def __post_init__(self):
+        if self.refinement is not None:
+            from .refine import Refinement
+
+            if not isinstance(self.refinement, Refinement):
+                raise _err("Solver.refinement", self.refinement, "None or a jaxspark.refine.Refinement")
         if self.tree_capacity is not None and not (hasattr(self.tree_capacity, "far")
                                                    and hasattr(self.tree_capacity, "near")):
             raise _err("Solver.tree_capacity", self.tree_capacity,
@@ -521,6 +529,8 @@ class Scene:
         if len(set(names)) != len(names):
             raise _err("Scene.species", names, "unique species names")
         object.__setattr__(self, "species", sp)
+        if self.solver.refinement is not None:
+            self.solver.refinement.check(self.geometry, self.solver.adapt_h)
         if self.external.kind == "uniform" and len(self.external.vector) != d:
             raise _err("ExternalField.vector", self.external.vector, f"{d} components")
         if self.external.kind == "point_charge":

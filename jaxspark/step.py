@@ -53,7 +53,9 @@ class StepInfo(NamedTuple):
     outflow_charge (S,), outflow_counts (S,), chemistry_counts (S,) count change by chemistry;
     overflow (bool): the neighbour list overflowed (the step must be recomputed);
     field_overflow (bool): the tree field's interaction lists overflowed (its field is NaN; the
-    driver grows Solver.tree_capacity and recomputes the chunk).
+    driver grows Solver.tree_capacity and recomputes the chunk);
+    capacity_overflow (bool): a refinement pass found too few free slots (the driver grows the
+    state, jaxspark.refine.grown_state, and recomputes the chunk).
     """
 
     dt: Float[Array, ""]
@@ -71,6 +73,7 @@ class StepInfo(NamedTuple):
     chemistry_counts: Float[Array, " species"]
     overflow: Bool[Array, ""]
     field_overflow: Any = False
+    capacity_overflow: Any = False
 
 
 class Env(NamedTuple):
@@ -873,6 +876,47 @@ def _adapt_h(scene, state, nbrs):
     return state._replace(h=jnp.where(state.alive, h, state.h))
 
 
+def _refine(scene, state, params, nbrs, env):
+    """Every ``refinement.every`` steps, one refinement pass (jaxspark.refine.refine_pass) on
+    the environment ``env`` of ``state``; when it changed particles, the neighbour list is
+    rebuilt and the environment recomputed. Returns (state, nbrs, env, capacity overflow)."""
+    ref = scene.solver.refinement
+    if ref is None or nbrs is None:
+        return state, nbrs, env, jnp.asarray(False)
+    import dataclasses
+
+    from . import refine
+    from .kernels import get_kernel
+
+    n = state.positions.shape[0]
+    idx = _pairs(nbrs)
+    dens = env.densities[jnp.arange(n), state.species]
+    h_cap = min(ref.h_max, nbrs.cutoff / get_kernel(scene.solver.sph_kernel).support)
+    kinetic = tuple(s.transport.motion == "momentum" for s in scene.species)
+
+    def run_pass(st):
+        loc = refine.Local(st.positions, env.E_abs, dens,
+                           refine.grad_ratio(st.positions, dens, st.species, st.alive, idx),
+                           jnp.full((n,), scene.gas.number_density, st.positions.dtype))
+        new, info = refine.refine_pass(ref, st, loc, idx, geometry=scene.geometry,
+                                       domain=scene.domain, masses=scene.masses,
+                                       kinetic=kinetic, h_cap=h_cap)
+        return new, info.overflow, (info.n_split + info.n_merged) > 0
+
+    def skip(st):
+        return st, jnp.asarray(False), jnp.asarray(False)
+
+    due = jax.lax.stop_gradient((state.step % int(ref.every)) == 0)
+    new, overflow, changed = jax.lax.cond(due, run_pass, skip, state)
+    # force a rebuild of the list (a daughter may sit within skin / 2 of its slot's old place)
+    ref_pos = jnp.where(changed & new.alive[:, None], jnp.inf, nbrs.reference_positions)
+    nbrs = _maybe_update(scene, dataclasses.replace(nbrs, reference_positions=ref_pos),
+                         new.positions, new.alive)
+    env = jax.lax.cond(changed, lambda s: environment(scene, s, params, nbrs),
+                       lambda s: env._replace(nbrs=nbrs), new)
+    return new, nbrs, env, overflow
+
+
 def make_step_fn(scene: Scene):
     """The un-jitted pure step (state, params, nbrs, t_stop) -> (state, nbrs, StepInfo)."""
 
@@ -882,6 +926,7 @@ def make_step_fn(scene: Scene):
         nbrs = _maybe_update(scene, nbrs, state.positions, state.alive)
         state = _adapt_h(scene, state, nbrs)
         env0 = environment(scene, state, params, nbrs)
+        state, nbrs, env0, capacity_overflow = _refine(scene, state, params, nbrs, env0)
         limits = dt_limits(scene, state, env0, params, t_stop)
         limiter = jnp.argmin(limits).astype(jnp.int32)
         dt = limits[limiter]
@@ -907,7 +952,8 @@ def make_step_fn(scene: Scene):
         ledger = {k: jnp.where(active, v, jnp.zeros_like(v)) for k, v in ledger.items()}
         overflow = jnp.asarray(False) if nbrs is None else _overflowed(nbrs)
         info = StepInfo(dt=dt, limiter=limiter, dt_limits=limits, overflow=overflow,
-                        field_overflow=jnp.asarray(field_overflow), **ledger)
+                        field_overflow=jnp.asarray(field_overflow),
+                        capacity_overflow=capacity_overflow, **ledger)
         return new, nbrs, info
 
     return step
