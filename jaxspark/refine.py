@@ -9,11 +9,18 @@ slot keeps daughter 0 (the centre); the others fill free slots (:mod:`jaxspark.c
 Stencils (:data:`STENCILS`, chosen by the density error they give, measured in
 scripts/refine_stencils.py -> docs/benchmarks/refine.json):
 
-| stencil | geometry      | daughters                  | eps   | alpha | lambda_centre |
-|---------|---------------|----------------------------|-------|-------|---------------|
-| line3   | 1d            | centre + 2                 | see :data:`STENCILS`                  |
-| hex7    | 2d, axisym    | centre + hexagon (Vacondio et al. 2013) |                          |
-| cube9   | 3d            | centre + 8 cube corners    |                                       |
+| stencil | geometry   | daughters                 | eps   | alpha | lambda_centre | L2 error (1 particle) |
+|---------|------------|---------------------------|-------|-------|---------------|-----------------------|
+| line3   | 1d         | centre + 2                | 0.425 | 0.825 | 0.4023        | 0.27 %                |
+| hex7    | 2d, axisym | centre + hexagon          | 0.4   | 0.9   | 0.1787        | 0.86 %                |
+| cube9   | 3d         | centre + 8 cube corners   | 0.325 | 0.95  | 0.0556        | 0.98 %                |
+
+hex7 is Vacondio et al.'s (2013) choice (the script reproduces their centre weight): on a
+lattice it changes the density 3x less than the single-particle optimum of the script's table
+(0.04 % against 0.14 %). The others are the table's optimum with every daughter carrying
+between 0.5 / k and 2 / k of the parent (the least-squares weights go negative otherwise;
+Feldman & Bonet 2007 make the same point). Splitting every particle changes the SPH density at
+the original positions by at most :data:`SPLIT_DENSITY_ERROR`.
 
 In axisym every daughter ring carries the plane weight lambda_j (not lambda_j r_j / r): the
 stencil is symmetric, so sum_j c_j r_j = c_p r_p and sum_j c_j z_j = c_p z_p (the charge centroid
@@ -46,7 +53,7 @@ with concrete arrays, :func:`split` raises ValueError for them.
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
@@ -110,10 +117,12 @@ STENCILS = {
 #: The stencil a geometry uses unless Refinement.stencil names another.
 DEFAULT_STENCIL = {"1d": "line3", "2d": "hex7", "axisym": "hex7", "3d": "cube9"}
 
-#: Largest relative change of the SPH density a split of every particle makes at the original
-#: particle positions (cubic kernel, h = 1.2 spacing; interior of a square lattice and of a
-#: disordered cloud); measured by scripts/refine_stencils.py, see docs/benchmarks/refine.json.
-SPLIT_DENSITY_ERROR = {"lattice": 0.02, "cloud": 0.05}
+#: Bound on the relative change of the SPH density a split of every particle makes at the
+#: original particle positions (cubic kernel, h = 1.3 spacing, away from the edges) for every
+#: stencil: on a lattice, on a disordered cloud (lattice jittered by +-0.3 spacing), and for
+#: hex7 rings on an (r, z) lattice (the package's ring-averaged sum). Measured maxima
+#: (scripts/refine_stencils.py, docs/benchmarks/refine.json): 0.34 %, 0.49 %, 0.19 %.
+SPLIT_DENSITY_ERROR = {"lattice": 0.005, "cloud": 0.01, "axisym_lattice": 0.005}
 
 
 def stencil_for(geometry: str, name: Optional[str] = None) -> Stencil:
@@ -166,8 +175,6 @@ def split(state: State, mask, *, geometry: str, stencil: Optional[Stencil] = Non
     differentiable w.r.t. positions, counts, h, velocities, temperatures.
     """
     st = stencil_for(geometry) if stencil is None else stencil
-    n = state.positions.shape[0]
-    k = st.k
     mask = jax.lax.stop_gradient(jnp.asarray(mask, bool)) & state.alive
     fits = stencil_fits(state.positions, state.h, st, domain, geometry)
     if _concrete(mask) and _concrete(fits):
@@ -181,7 +188,13 @@ def split(state: State, mask, *, geometry: str, stencil: Optional[Stencil] = Non
                 f"split stencil {st.name!r} (eps = {st.eps} h): particle {p} at "
                 f"{np.asarray(state.positions[p]).tolist()} with h = {float(state.h[p])!r} would "
                 f"put daughters {where}; split only particles at least eps h inside")
-    mask = mask & jax.lax.stop_gradient(fits)
+    return _split_jit(state, mask & jax.lax.stop_gradient(fits), st)
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _split_jit(state: State, mask, st: Stencil):
+    n = state.positions.shape[0]
+    k = st.k
     # k - 1 new slots per parent, parent-major
     req = jnp.repeat(mask, k - 1)
     slots, _ = capacity.assign_slots(state.alive, req)
@@ -225,6 +238,13 @@ def merge(state: State, keep, drop, *, masses, kinetic=None, geometry: str = "3d
     species where ``kinetic`` (S,) bool is True, "momentum" species) exactly; vib_energy summed.
     masses (S,) kg per entity; h_max: cap on the merged h [m]. jit-able, differentiable.
     """
+    return _merge_jit(state, keep, drop, tuple(float(m) for m in masses),
+                      None if kinetic is None else tuple(bool(k) for k in kinetic), geometry,
+                      None if h_max is None else float(h_max))
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4, 5, 6))
+def _merge_jit(state, keep, drop, masses, kinetic, geometry, h_max):
     n = state.positions.shape[0]
     keep = jnp.asarray(keep, jnp.int32)
     drop = jnp.asarray(drop, jnp.int32)
@@ -273,6 +293,12 @@ def merge_partners(state: State, idx, candidate, radius):
     their nearest candidate neighbour on the pair list ``idx`` (2, P) (padding N) of the same
     species and count sign, closer than ``radius`` (N,) m, when the choice is mutual; keep is
     the lower index. Sentinel N elsewhere. Integer output (no gradient)."""
+    return _partners_jit(state, jnp.asarray(idx), jnp.asarray(candidate, bool),
+                         jnp.asarray(radius))
+
+
+@jax.jit
+def _partners_jit(state, idx, candidate, radius):
     n = state.positions.shape[0]
     idx = jnp.asarray(idx)
     i, j = idx[0], idx[1]
@@ -510,12 +536,11 @@ def refine_pass(ref: Refinement, state: State, loc: Local, idx, *, geometry: str
 # ---------------------------------------------------------------------------------------------
 # host side: start check, growth
 # ---------------------------------------------------------------------------------------------
-def check_start(ref: Refinement, state: State, geometry: str) -> None:
-    """ValueError if the particles needed to refine the Region criteria down to their h
-    (estimated as sum_k (h_k / h_target,k)^D over alive particles, with the other criteria at
-    h_min... only Regions are known before the run) exceed Refinement.max_particles."""
-    if ref.max_particles is None:
-        return
+def check_start(ref: Refinement, state: State, geometry: str) -> float:
+    """The particles the Region criteria ask for at the start: sum_k k^g_k over alive particles,
+    g_k = ceil(log_k (h_k / (split_above h_t,k))^D) generations of splits (h shrinks by k^(1/D)
+    per split once it follows the density; the other criteria depend on the run); ValueError naming
+    Refinement.max_particles if that exceeds it. Host function."""
     pos = np.asarray(jax.device_get(jax.lax.stop_gradient(state.positions)))
     h = np.asarray(jax.device_get(jax.lax.stop_gradient(state.h)))
     alive = np.asarray(state.alive, bool)
@@ -526,13 +551,17 @@ def check_start(ref: Refinement, state: State, geometry: str) -> None:
             inside = np.all((pos >= np.asarray(c.lo)) & (pos <= np.asarray(c.hi)), axis=1)
             ht = np.where(inside, np.minimum(ht, c.h), ht)
     ht = np.clip(ht, ref.h_min, ref.h_max)
-    need = float(np.sum(np.maximum(1.0, (h[alive] / ht[alive]) ** D)))
-    if need > ref.max_particles:
+    k = stencil_for(geometry, ref.stencil).k
+    ratio = np.maximum(h[alive] / (ref.split_above * ht[alive]), 1.0)
+    gens = np.ceil(np.log(ratio ** D) / math.log(k) - 1e-9)   # splits until h <= split_above h_t
+    need = float(np.sum(float(k) ** gens))
+    if ref.max_particles is not None and need > ref.max_particles:
         hmin = float(np.min(ht[alive])) if alive.any() else ref.h_min
         raise ValueError(
             f"Refinement: the criteria ask for h down to {hmin:.3g} m, about {need:.3g} particles "
-            f"(sum (h / h_target)^{D}), more than Refinement.max_particles = {ref.max_particles} "
+            f"(k^generations summed), more than Refinement.max_particles = {ref.max_particles} "
             "allows; raise max_particles or the Region h / Refinement.h_min")
+    return need
 
 
 def grown_state(ref: Refinement, state: State, factor: float = 2.0) -> State:
@@ -546,5 +575,4 @@ def grown_state(ref: Refinement, state: State, factor: float = 2.0) -> State:
                 f"refinement needs more than Refinement.max_particles = {ref.max_particles} "
                 f"slots (state has {n}); raise max_particles or coarsen the criteria")
         size = min(size, int(ref.max_particles))
-        return capacity.grow(state, size / n)
-    return capacity.grow(state, factor)
+    return capacity.grow(state, 1.0 + (size - n) / n * (1 - 1e-12))

@@ -217,9 +217,11 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         scene.check_state(state)
     refinement = scene.solver.refinement
     if refinement is not None and int(state.step) == 0:
-        from .refine import check_start
+        from .refine import check_start, grown_state
 
-        check_start(refinement, state, scene.geometry)
+        need = check_start(refinement, state, scene.geometry)
+        if need > state.positions.shape[0]:  # room for what the Regions ask, before compiling
+            state = grown_state(refinement, state, 1.25 * need / state.positions.shape[0])
     if carry is None:
         carry = _compiled_init_carry(scene.without_setup())(state)
     chunk_steps = int(chunk_steps or scene.chunk_steps)
@@ -239,19 +241,6 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         tries = 0
         while True:
             (new, nbrs_new, carry_new), obs = fn(state, dyn_params, nbrs, carry, t_stop, step_stop)
-            if _capacity_overflowed(carry_new):
-                tries += 1
-                if tries > max_reallocations:
-                    raise RuntimeError(f"refinement still lacks free slots after {tries} "
-                                       f"enlargements (step {int(state.step)})")
-                from .refine import grown_state
-
-                state = grown_state(refinement, state)
-                nbrs = stepper.neighbors(state)
-                _log.info("refinement ran out of free slots in the chunk from step %d: state "
-                          "grown to %d slots, chunk recomputed", int(state.step),
-                          state.positions.shape[0])
-                continue
             if _field_overflowed(carry_new):
                 tries += 1
                 if tries > max_reallocations:
@@ -265,6 +254,19 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
                 fn = _compiled_chunk(dyn, n_blocks, k)
                 continue
             if not _overflow(nbrs_new):
+                if _capacity_overflowed(carry_new):
+                    tries += 1
+                    if tries > max_reallocations:
+                        raise RuntimeError(f"refinement still lacks free slots after {tries} "
+                                           f"enlargements (step {int(state.step)})")
+                    from .refine import grown_state
+
+                    state = grown_state(refinement, state)
+                    nbrs = stepper.neighbors(state)
+                    _log.info("refinement ran out of free slots in the chunk from step %d: "
+                              "state grown to %d slots, chunk recomputed", int(state.step),
+                              state.positions.shape[0])
+                    continue
                 break
             tries += 1
             if tries > max_reallocations:

@@ -967,6 +967,9 @@ def make_step(scene: Scene) -> Stepper:
     def neighbors(state: State, capacity_multiplier: float = 1.0):
         if not scene.needs_neighbors:
             return None
+        if scene.solver.refinement is not None:  # pairs grow as refinement fills the free slots
+            alive = max(int(np.sum(np.asarray(state.alive))), 1)
+            capacity_multiplier *= max(1.0, state.positions.shape[0] / alive)
         return _allocate_neighbors(scene, state, capacity_multiplier)
 
     def env_fn(state, params, nbrs=None):

@@ -9,7 +9,8 @@
 2. Lattice and disordered cloud: the SPH density n(x) = sum_j c_j W(|x - x_j|, h_j) of a square
    (cubic) lattice with h = 1.3 spacing, and of the same lattice jittered by +-0.3 spacing, before
    and after splitting every particle with the package's split; the relative change at the
-   original particle positions, away from the edges (max and rms).
+   original particle positions, away from the edges (max and rms); in axisym (hex7) the
+   package's ring-averaged SPH sum at the parents' slots on an (r, z) lattice of rings.
 Independent numpy kernel (not the package's); only the split itself is the package's.
 """
 
@@ -89,6 +90,37 @@ def lattice_error(stencil, d, n_side, jitter, seed=0):
             "n_probes": int(len(probes))}
 
 
+def axisym_error(stencil, jitter=0.0, seed=0):
+    """Rings on an (r, z) lattice (r from 6.5 spacings, counts 2 pi r): the package's SPH sum
+    sum_j c_j W_ring(x_k, x_j; h_kj) at the parents' slots (the centre daughters) before and
+    after splitting every ring."""
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxspark import capacity, refine, sph
+    from jaxspark.neighbors import neighbor_pairs
+    from jaxspark.state import make_state
+
+    rng = np.random.default_rng(seed)
+    R, Z = np.meshgrid(np.arange(6, 22) + 0.5, np.arange(16.0), indexing="ij")
+    pos = np.stack([R.ravel(), Z.ravel()], 1)
+    pos = pos + rng.uniform(-jitter, jitter, pos.shape)
+    st = capacity.grow(make_state(pos, 2 * np.pi * pos[:, 0], geometry="axisym", h=1.3), 7.01)
+    new, _ = refine.split(st, st.alive, geometry="axisym", stencil=stencil)
+
+    def dens(s):
+        nb = neighbor_pairs(s.positions, 2 * 1.3 * 1.01, geometry="axisym", mask=s.alive,
+                            capacity_multiplier=1.5)
+        return np.asarray(sph.interpolate(s.counts, s.positions, s.h, jnp.ones(s.n_particles),
+                                          nb.idx, geometry="axisym", mask=s.alive))
+
+    inner = np.nonzero(np.all((pos > [6 + 5.2, 5.2]) & (pos < [22 - 5.2, 15 - 5.2]), axis=1))[0]
+    rel = np.abs(dens(new)[inner] - dens(st)[inner]) / dens(st)[inner]
+    return {"max": float(rel.max()), "rms": float(np.sqrt(np.mean(rel**2))),
+            "n_probes": int(len(inner))}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -98,7 +130,7 @@ def main(argv=None):
     out = {"kernel": "cubic", "h_over_spacing": 1.3, "jitter": 0.3, "stencils": {}}
     dims = {"line3": 1, "hex7": 2, "cube9": 3}
     npts = {1: 2001, 2: 161, 3: 41 if not args.quick else 25}
-    sides = {1: 60, 2: 24, 3: 13 if not args.quick else 12}
+    sides = {1: 60, 2: 24, 3: 16 if not args.quick else 13}
     for name, d in dims.items():
         st = refine.STENCILS[name]
         offs = np.asarray(st.offsets)
@@ -117,12 +149,15 @@ def main(argv=None):
                  "lattice": lattice_error(st, d, sides[d], 0.0),
                  "cloud": lattice_error(st, d, sides[d], 0.3)}
         if name == "hex7":
+            entry["axisym_lattice"] = axisym_error(st)
+            entry["axisym_cloud"] = axisym_error(st, 0.3)
             # the alternative: the table's constrained optimum
             alt = refine._make("hex7", list(offs[1:]), best["lambda_centre"], best["eps"],
                                best["alpha"], 2)
             entry["alternative_best_of_table"] = {
                 "lattice": lattice_error(alt, d, sides[d], 0.0),
-                "cloud": lattice_error(alt, d, sides[d], 0.3)}
+                "cloud": lattice_error(alt, d, sides[d], 0.3),
+                "axisym_lattice": axisym_error(alt)}
         out["stencils"][name] = entry
         print(name, {k: entry[k] for k in ("eps", "alpha", "lambda_centre",
                                            "single_particle_l2_error", "lattice", "cloud")},

@@ -231,18 +231,21 @@ def test_target_h_and_criteria():
     assert np.allclose(hi, 0.5 / float(co.alpha - co.eta2 - co.eta3))
 
 
-def _refined_scene(n_per_axis=9, every=5, **kw):
+def _refined_scene(n_per_axis=9, every=5, criterion="field", h_max=3.0, **kw):
     import jaxspark
 
-    sc = jaxspark.scenes.get("gaussian-drift", n_per_axis=n_per_axis)
+    sc = jaxspark.scenes.get("gaussian-drift", n_per_axis=n_per_axis, **kw)
     h0 = float(sc.initial_state().h[0])
-    ref = refine.Refinement(criteria=(refine.Region((-1.5e-5, -1.5e-5), (1.5e-5, 1.5e-5),
-                                                    0.5 * h0),),
-                            h_min=0.1 * h0, h_max=3 * h0, every=every, **kw)
+    # the uniform 5 MV/m field asks for h = 0.5 h0 everywhere: unknown before the run, so the
+    # first pass runs out of free slots; a Region is known and sized before the run
+    crit = (refine.FieldStrength(E_ref=5e6, h_ref=0.5 * h0) if criterion == "field" else
+            refine.Region((-1.5e-5, -1.5e-5), (1.5e-5, 1.5e-5), 0.5 * h0))
+    ref = refine.Refinement(criteria=(crit,), h_min=0.1 * h0, h_max=h_max * h0, every=every)
     return dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, adapt_h=True,
                                                               refinement=ref)), h0
 
 
+@pytest.mark.slow
 def test_run_with_refinement_grows_capacity_and_conserves(caplog):
     import logging
 
@@ -259,3 +262,54 @@ def test_run_with_refinement_grows_capacity_and_conserves(caplog):
     tot0 = float(jnp.sum(jnp.where(s0.alive, s0.counts, 0)))
     tot1 = float(jnp.sum(jnp.where(st.alive, st.counts, 0)))
     assert abs(tot1 - tot0) <= 1e-12 * tot0
+
+
+@pytest.mark.slow
+def test_gradient_through_refinement_matches_finite_differences():
+    """jax.grad of a short run with refinement passes (a Region split at step 0, merges outside)
+    against central differences; the refinement pattern (alive mask) is the same at +-delta
+    (h_max = 1.5 h0: no merge candidates, whose lattice ties could flip)."""
+    import jaxspark
+
+    sc, h0 = _refined_scene(n_per_axis=7, every=3, criterion="region", h_max=1.5)
+    sc = dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, dt_fixed=2e-12))
+    p0 = sc.default_params()
+
+    def run(x):
+        p = dict(p0, log_mobility=p0["log_mobility"] + x, log_diffusion=p0["log_diffusion"] + x)
+        return jaxspark.simulate(sc, p, n_steps=6, chunk_steps=6).state
+
+    def loss(x):
+        st = run(x)
+        c = jnp.where(st.alive, st.counts, 0.0)
+        return jnp.sum(c * st.positions[:, 1] ** 2) / jnp.sum(c) * 1e10
+
+    s0 = sc.initial_state()
+    sp, sm = run(1e-4), run(-1e-4)
+    assert np.array_equal(np.asarray(sp.alive), np.asarray(sm.alive))     # frozen pattern
+    assert int(sp.alive.sum()) != int(s0.alive.sum())                       # refinement acted
+    g = float(jax.grad(loss)(0.0))
+    fd = (float(loss(1e-4)) - float(loss(-1e-4))) / 2e-4
+    assert np.isfinite(g) and abs(g - fd) <= 1e-4 * abs(fd) + 1e-12
+
+
+def test_gradient_of_split_and_merge_operations():
+    """d/dx of a loss after split then merge (pattern frozen: masks and pairs fixed) against
+    central differences, x shifting positions, counts and velocities."""
+    st = _random_state("2d", n=60, n_alive=8, seed=11)
+    mask = jnp.arange(60) < 4
+    keep = jnp.array([0, 1, 60])
+    drop = jnp.array([8, 14, 60])     # daughters of parents 0 and 1 (first free slots)
+
+    def f(x):
+        s = st._replace(positions=st.positions + x * jnp.linspace(0, 1, 120).reshape(60, 2),
+                        counts=st.counts * (1 + x), velocities=st.velocities * (1 + 2 * x))
+        s, _ = refine.split(s, mask, geometry="2d")
+        s = refine.merge(s, keep, drop, masses=MASSES, kinetic=KINETIC, geometry="2d")
+        a = s.alive
+        return (jnp.sum(jnp.where(a, s.counts * s.positions[:, 0] ** 2, 0.0))
+                + 1e-10 * jnp.sum(jnp.where(a, s.temperature * s.counts, 0.0)))
+
+    g = float(jax.grad(f)(0.0))
+    fd = (float(f(1e-6)) - float(f(-1e-6))) / 2e-6
+    assert abs(g - fd) <= 1e-6 * abs(fd)
