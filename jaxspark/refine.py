@@ -195,37 +195,44 @@ def split(state: State, mask, *, geometry: str, stencil: Optional[Stencil] = Non
 def _split_jit(state: State, mask, st: Stencil):
     n = state.positions.shape[0]
     k = st.k
+    # at most n // (k - 1) parents can find room: compact the mask to that many (index order)
+    m = max(1, n // (k - 1))
+    parents = jnp.nonzero(mask, size=m, fill_value=n)[0].astype(jnp.int32)
+    valid = parents < n
     # k - 1 new slots per parent, parent-major
-    req = jnp.repeat(mask, k - 1)
-    slots, _ = capacity.assign_slots(state.alive, req)
-    slots = slots.reshape(n, k - 1)
-    ok = mask & jnp.all(slots < n, axis=1)
-    overflow = jnp.any(mask & ~ok)
+    slots, _ = capacity.assign_slots(state.alive, jnp.repeat(valid, k - 1))
+    slots = slots.reshape(m, k - 1)
+    ok = valid & jnp.all(slots < n, axis=1)
+    overflow = jnp.sum(mask) > jnp.sum(ok)
     slots = jnp.where(ok[:, None], slots, n)
+    p = jnp.where(valid, parents, 0)
 
     w = jnp.asarray(st.weights, state.counts.dtype)
-    x = daughters(state.positions, state.h, st)                          # (N, k, d)
-    c_outer = state.counts[:, None] * w[None, 1:]                        # (N, k-1)
-    c_centre = state.counts - jnp.sum(c_outer, axis=1)
-    v_outer = state.vib_energy[:, None] * w[None, 1:]
-    v_centre = state.vib_energy - jnp.sum(v_outer, axis=1)
-    h_d = st.alpha * state.h
+    h_p = state.h[p]
+    x = daughters(state.positions[p], h_p, st)                            # (m, k, d)
+    c_outer = state.counts[p][:, None] * w[None, 1:]                      # (m, k-1)
+    c_centre = state.counts[p] - jnp.sum(c_outer, axis=1)
+    v_outer = state.vib_energy[p][:, None] * w[None, 1:]
+    v_centre = state.vib_energy[p] - jnp.sum(v_outer, axis=1)
+    h_d = st.alpha * h_p
 
     def rep(a):
-        return jnp.repeat(a, k - 1, axis=0)
+        return jnp.repeat(a[p], k - 1, axis=0)
 
     rows = State(
-        positions=x[:, 1:, :].reshape(n * (k - 1), -1),
+        positions=x[:, 1:, :].reshape(m * (k - 1), -1),
         velocities=rep(state.velocities), species=rep(state.species),
         counts=c_outer.reshape(-1), temperature=rep(state.temperature),
         gas_temperature=rep(state.gas_temperature), vib_energy=v_outer.reshape(-1),
-        h=rep(h_d), alive=rep(state.alive), time=state.time, step=state.step, key=state.key)
+        h=jnp.repeat(h_d, k - 1), alive=rep(state.alive), time=state.time, step=state.step,
+        key=state.key)
     new = capacity.fill(state, slots.reshape(-1), rows)
+    at = jnp.where(ok, parents, n)
     new = new._replace(
-        positions=jnp.where(ok[:, None], x[:, 0, :], new.positions),
-        counts=jnp.where(ok, c_centre, new.counts),
-        vib_energy=jnp.where(ok, v_centre, new.vib_energy),
-        h=jnp.where(ok, h_d, new.h))
+        positions=new.positions.at[at].set(x[:, 0, :], mode="drop"),
+        counts=new.counts.at[at].set(c_centre, mode="drop"),
+        vib_energy=new.vib_energy.at[at].set(v_centre, mode="drop"),
+        h=new.h.at[at].set(h_d, mode="drop"))
     return new, overflow
 
 
