@@ -16,7 +16,7 @@ from .run import Result, rollout, simulate
 __all__ = [
     "__version__",
     # subpackages and modules (scenes, field, chemistry, ensemble, calibrate: imported on first use)
-    "scenes", "field", "chemistry", "units", "stop", "ensemble", "calibrate",
+    "scenes", "field", "chemistry", "units", "stop", "ensemble", "calibrate", "refine",
     # what a run compiles
     "Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField", "Solver", "Safety",
     # how a run starts and ends (initial condition, seed, t_end, reference, stop criteria)
@@ -41,6 +41,8 @@ def __getattr__(name: str):
         import jaxspark.ensemble
     elif name == "calibrate":
         import jaxspark.calibrate
+    elif name == "refine":
+        import jaxspark.refine
     else:
         raise AttributeError(f"module 'jaxspark' has no attribute {name!r}")
     return globals()[name]

@@ -71,7 +71,8 @@ from .units import K_BOLTZMANN
 __all__ = ["Stencil", "STENCILS", "DEFAULT_STENCIL", "stencil_for", "daughters", "stencil_fits",
            "split", "merge", "merge_partners", "Region", "FieldStrength", "IonisationLength",
            "DensityGradient", "Refinement", "target_h", "refine_pass", "PassInfo",
-           "check_start", "grown_state", "SPLIT_DENSITY_ERROR"]
+           "check_start", "grown_state", "SPLIT_DENSITY_ERROR", "Local", "grad_ratio",
+           "needs_gradient"]
 
 
 class Stencil(NamedTuple):
@@ -338,8 +339,9 @@ def _partners_jit(state, idx, candidate, radius):
 # ---------------------------------------------------------------------------------------------
 class Local(NamedTuple):
     """What criteria may use at each particle: positions (N, d) m, E_abs (N,) V/m, density of
-    the particle's own species (N,) m^-3, relative density gradient |grad n|/n (N,) 1/m, gas
-    number density (N,) m^-3."""
+    the particle's own species (N,) m^-3, relative density gradient |grad n|/n (N,) 1/m (None
+    unless a DensityGradient criterion needs it: :func:`needs_gradient`), gas number density
+    (N,) m^-3."""
 
     positions: jax.Array
     E_abs: jax.Array
@@ -412,6 +414,11 @@ class DensityGradient:
 
 
 CRITERIA = (Region, FieldStrength, IonisationLength, DensityGradient)
+
+
+def needs_gradient(ref) -> bool:
+    """Whether a criterion of ``ref`` uses Local.grad_ratio (a pass over the pair list)."""
+    return any(isinstance(c, DensityGradient) for c in ref.criteria)
 
 
 @dataclass(frozen=True)

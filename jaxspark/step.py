@@ -895,8 +895,9 @@ def _refine(scene, state, params, nbrs, env):
     kinetic = tuple(s.transport.motion == "momentum" for s in scene.species)
 
     def run_pass(st):
-        loc = refine.Local(st.positions, env.E_abs, dens,
-                           refine.grad_ratio(st.positions, dens, st.species, st.alive, idx),
+        grad = (refine.grad_ratio(st.positions, dens, st.species, st.alive, idx)
+                if refine.needs_gradient(ref) else None)
+        loc = refine.Local(st.positions, env.E_abs, dens, grad,
                            jnp.full((n,), scene.gas.number_density, st.positions.dtype))
         new, info = refine.refine_pass(ref, st, loc, idx, geometry=scene.geometry,
                                        domain=scene.domain, masses=scene.masses,

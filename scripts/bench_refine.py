@@ -6,7 +6,7 @@ Scene: gaussian-drift (2d, drift + diffusion through SPH, neighbour list, adapti
 about n particles and 50 % spare slots; a Region asks for h / 2 over the central tenth of the
 particles (split), h_max = 3 h0 elsewhere (merge candidates everywhere else). Timed, jitted,
 interleaved (plain step, pass, step with the pass hooked in, repeated): 1. one step of the scene
-without refinement; 2. jaxspark.refine.refine_pass alone (criteria, merge pairing, merge, split)
+without refinement; 2. jaxspark.refine.refine_pass alone (criteria, merge pairing, merge, split; a Region criterion: no density-gradient pass)
 on that state; 3. one step with Refinement(every=1) (pass + list rebuild + environment
 recomputed); 4. one plain step on the refined state (the step with the pass runs on it). The
 pass runs every ``Refinement.every`` steps; the amortised cost is
@@ -30,6 +30,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--skip-refined-step", action="store_true",
+                    help="leave out the plain step on the refined state (its h not yet adapted: "
+                         "many pairs, slow)")
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "benchmarks", "refine_speed.json"))
     args = ap.parse_args(argv)
     import jax
@@ -61,18 +64,18 @@ def main(argv=None):
 
     @jax.jit
     def one_pass(st, env, idx):
-        loc = refine.Local(st.positions, env.E_abs, dens,
-                           refine.grad_ratio(st.positions, dens, st.species, st.alive, idx),
+        loc = refine.Local(st.positions, env.E_abs, dens, None,
                            jnp.full((n,), plain.gas.number_density))
         return refine.refine_pass(ref, st, loc, idx, geometry=plain.geometry, domain=plain.domain,
                                   masses=plain.masses, kinetic=kinetic)
 
-    refined, _ = one_pass(state, env, nb.idx)
-    nb_ref = sp.neighbors(refined)
     fns = {"step": lambda: sp.step(state, params, nb),
-           "step_on_refined": lambda: sp.step(refined, params, nb_ref),
            "pass": lambda: one_pass(state, env, nb.idx),
            "step_with_pass": lambda: sh.step(state, params, nb)}
+    if not args.skip_refined_step:
+        refined, _ = one_pass(state, env, nb.idx)
+        nb_ref = sp.neighbors(refined)
+        fns["step_on_refined"] = lambda: sp.step(refined, params, nb_ref)
     for f in fns.values():
         jax.block_until_ready(f())
     times = {k: [] for k in fns}
@@ -89,7 +92,8 @@ def main(argv=None):
            "pass_over_step": best["pass"] / best["step"],
            "hooked_over_step_minus_1": best["step_with_pass"] / best["step"] - 1.0,
            "hooked_over_step_on_refined_minus_1":
-               best["step_with_pass"] / best["step_on_refined"] - 1.0,
+               best["step_with_pass"] / best["step_on_refined"] - 1.0
+               if "step_on_refined" in best else None,
            "note": "CPU timings on a shared 2-core machine (other jobs running); interleaved, "
                    "best of repeat. The pass runs every Refinement.every steps: its amortised "
                    "share is hooked_over_step_minus_1 / every."}

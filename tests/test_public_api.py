@@ -7,7 +7,7 @@ import types
 
 import jaxspark
 
-MODULES = {"scenes", "field", "chemistry", "units", "stop", "ensemble", "calibrate"}
+MODULES = {"scenes", "field", "chemistry", "units", "stop", "ensemble", "calibrate", "refine"}
 CLASSES = {"Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField", "Solver", "Safety",
            "State", "Result", "Setup"}
 FUNCTIONS = {"make_state", "make_step", "simulate", "rollout"}
