@@ -909,10 +909,12 @@ def _refine(scene, state, params, nbrs, env):
 
     due = jax.lax.stop_gradient((state.step % int(ref.every)) == 0)
     new, overflow, changed = jax.lax.cond(due, run_pass, skip, state)
-    # force a rebuild of the list (a daughter may sit within skin / 2 of its slot's old place)
-    ref_pos = jnp.where(changed & new.alive[:, None], jnp.inf, nbrs.reference_positions)
-    nbrs = _maybe_update(scene, dataclasses.replace(nbrs, reference_positions=ref_pos),
-                         new.positions, new.alive)
+    def rebuild(nb):  # forced (a daughter may sit within skin / 2 of its slot's old place)
+        ref_pos = jnp.where(new.alive[:, None], jnp.inf, nb.reference_positions)
+        return _update_neighbors(dataclasses.replace(nb, reference_positions=ref_pos),
+                                 new.positions, new.alive)
+
+    nbrs = jax.lax.cond(changed, rebuild, lambda nb: nb, nbrs)
     env = jax.lax.cond(changed, lambda s: environment(scene, s, params, nbrs),
                        lambda s: env._replace(nbrs=nbrs), new)
     return new, nbrs, env, overflow

@@ -203,6 +203,14 @@ def test_bad_input_names_the_setting():
         refine.Refinement(h_min=1e-6, split_above=1.2, merge_below=0.6).check("2d", True)
     with pytest.raises(ValueError, match="Solver.adapt_h"):
         refine.Refinement(h_min=1e-6).check("2d", False)
+    import jaxspark
+
+    sc = jaxspark.scenes.get("gaussian-drift", n_per_axis=5)
+    with pytest.raises(ValueError, match="Solver.adapt_h"):        # at scene construction
+        dataclasses.replace(sc, solver=dataclasses.replace(
+            sc.solver, refinement=refine.Refinement(h_min=1e-7)))
+    with pytest.raises(ValueError, match="Solver.refinement"):
+        dataclasses.replace(sc.solver, refinement="fine")
     with pytest.raises(ValueError, match="Refinement.stencil"):
         refine.Refinement(h_min=1e-6, stencil="cube9").check("2d", True)
     ref = refine.Refinement(criteria=(refine.Region((0, 0), (1, 1), 1e-4),), h_min=1e-5,
