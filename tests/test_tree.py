@@ -178,6 +178,35 @@ def test_ring_green_matches_the_field_module():
     assert float(jnp.max(jnp.abs(ring_green(r, a, dz, 0.01) / ref - 1.0))) < 1e-13
 
 
+def test_ring_taylor_matches_mpmath_derivatives():
+    """Every partial derivative d^gamma F (|gamma| <= 4) of the ring Green's function
+    F = (2/pi) K(m) / S (bare and lifted) from ring_multipole.ring_taylor equals mpmath's
+    30-digit numerical differentiation of mpmath.ellipk to 1e-12 relative (scaled by the largest
+    derivative of the same order), at points covering m0 from 0 (target on the axis) through
+    the series/recurrence switch to 0.9995 (nearly touching rings)."""
+    mp = pytest.importorskip("mpmath")
+    from jaxspark.field.ring_multipole import _taylor, ring_taylor
+
+    p = 4
+    tay = _taylor(p)
+    pts = np.array([(0.0, 1.0, 0.3), (0.3, 0.1, 2.0), (0.033, 1.63, 0.83), (1.0, 0.05, 0.3),
+                    (1.27, 0.54, -0.92), (0.5, 0.52, 0.01)])
+    mp.mp.dps = 30
+    for l2 in (0.0, 0.0025):
+        def f(r, a, dz):
+            s2 = (r + a) ** 2 + dz ** 2 + l2
+            return 2 / mp.pi * mp.ellipk(4 * a * r / s2) / mp.sqrt(s2)
+
+        got = np.asarray(jax.jit(lambda r, a, dz: ring_taylor(p, r, a, dz, l2))(*(jnp.asarray(c) for c in pts.T)))
+        got = got * tay.factorial[:, None]
+        for j, (r, a, dz) in enumerate(pts):
+            ref = np.array([float(mp.diff(f, (mp.mpf(r), mp.mpf(a), mp.mpf(dz)), g)) for g in tay.mono])
+            order = np.array([sum(g) for g in tay.mono])
+            scale = np.array([np.max(np.abs(ref[order == k])) for k in order])
+            err = np.max(np.abs(got[:, j] - ref) / scale)
+            assert err < 1e-12, (l2, (r, a, dz), err)
+
+
 @lru_cache(maxsize=None)
 def _ring_far(p):
     """Jitted ring M2L + L2P (compiled once per p)."""
