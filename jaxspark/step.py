@@ -387,6 +387,28 @@ def _safe_div(a, b):
     return jnp.where(ok, a / jnp.where(ok, b, 1.0), jnp.inf)
 
 
+@jax.custom_jvp
+def _quotient(x, y):
+    """x / y with the derivative written d(x/y) = (dx - (x/y) dy) / y: finite wherever x / y and
+    1 / y are (JAX's own rule forms x / y^2, which overflows for |y| < 1e-154, e.g. the
+    normalisations of a sparse species with counts ~1e-250, and turns into inf * 0 = NaN)."""
+    return x / y
+
+
+@_quotient.defjvp
+def _quotient_jvp(primals, tangents):
+    x, y = primals
+    dx, dy = tangents
+    q = x / y
+    return q, (dx - q * dy) / y
+
+
+def _ratio(x, y):
+    """x / y where y > 0, else 0 (double where; scale-safe derivative, see ``_quotient``)."""
+    ok = y > 0
+    return jnp.where(ok, _quotient(x, jnp.where(ok, y, 1.0)), 0.0)
+
+
 def dt_limits(scene: Scene, state: State, env: Env, params, t_stop: Float[ArrayLike, ""]
               ) -> Float[Array, " limiters"]:
     """Candidate time steps, one per jaxspark.scene.LIMITERS entry  [s] (inf where unused)."""
@@ -807,8 +829,7 @@ def _conservative_changes(scene, mech, state, env, amounts, host_kernel=False):
             prod = sum(jnp.where(nu_j[s, j] > 0, nu_j[s, j] * ev[:, j], 0.0) for j in js)
             cons = sum(jnp.where(nu_j[s, j] < 0, nu_j[s, j] * ev[:, j], 0.0) for j in js)
             nk = norms[s]
-            a_p = jnp.where(nk[:, 0] > 0, prod / jnp.where(nk[:, 0] > 0, nk[:, 0], 1.0), 0.0)
-            a_c = jnp.where(nk[:, 1] > 0, cons / jnp.where(nk[:, 1] > 0, nk[:, 1], 1.0), 0.0)
+            a_p, a_c = _ratio(prod, nk[:, 0]), _ratio(cons, nk[:, 1])
             vals = jnp.stack([a_p, a_c], axis=-1)
             cols.append(jnp.where(masks[hs][:, None], vals, 0.0))
             targets.append(s)

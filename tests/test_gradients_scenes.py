@@ -32,6 +32,7 @@ SMALL = {
     "dielectric-relaxation": dict(radius_cells=2.0),
     "gaussian-drift": dict(n_per_axis=5),
     "leader-tip": dict(n=12),
+    "planar-front": dict(particles_per_efold=0.5),
 }
 DT = {"avalanche": 1e-11, "dielectric-relaxation": 1e-13, "gaussian-drift": 1e-11,
       "leader-tip": 1e-10}
@@ -135,10 +136,7 @@ SLOW_SCENES = ("avalanche", "leader-tip")
 
 # known failures, each with its reason (strict: the test fails once the scene is fixed, so the
 # entry must then be removed)
-XFAIL_SCENES = {
-    "planar-front": "NaN derivatives through the 1-D slab step (forward mode: every entry; "
-                    "reverse: the field and rate multipliers); found when the scene was merged",
-}
+XFAIL_SCENES: dict = {}
 
 
 def _scene_param(n):

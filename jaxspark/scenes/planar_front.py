@@ -114,7 +114,10 @@ class FrontPosition:
         has_next = ok[j] & (j > i)
         dn = n[i] - n[j]
         frac = jnp.where(has_next & (dn > 0), (n[i] - half) / jnp.where(dn > 0, dn, 1.0), 0.0)
-        return xs[i] + jnp.where(has_next, frac * (xs[j] - xs[i]), 0.0)
+        # a masked next row sits at x = +inf: take it out before the product (double where),
+        # or its cotangent 0 * inf poisons d frac with NaN
+        xj = jnp.where(has_next, xs[j], xs[i])
+        return xs[i] + jnp.where(has_next, frac * (xj - xs[i]), 0.0)
 
 
 def _coefficients(mechanism, E, N):
