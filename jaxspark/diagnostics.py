@@ -294,14 +294,8 @@ def _summary(traj, frame: int, centre_radius: float) -> dict:
     geometry = d["geometry"]
     center = ((0.0, d["tip"]["z"]) if (d["tip"] is not None and geometry == "axisym")
               else tuple(np.zeros(d["positions"].shape[1])))
-    E = field_vectors(d)
-    p_k = np.where(d["alive"], np.asarray(particle_power(d["charges"], d["velocities"], E)), 0.0)
-    dens = float(centre_power_density(d["positions"], p_k, d["h"], center=center,
-                                      radius=centre_radius, geometry=geometry, mask=d["alive"]))
+    p_k, dens, q_max, q_min = _frame_quantities(d, tuple(float(c) for c in center), float(centre_radius))
     vol = 4.0 / 3.0 * np.pi * centre_radius**3
-    q_max, q_min = (float(v) for v in charge_density_extremes(
-        d["positions"], d["charges"], d["h"], d["species"], center=center, geometry=geometry,
-        mask=d["alive"]))
     out = {
         "summary_frame": int(traj.step[frame]),
         "centre": {"center_m": [float(c) for c in center], "radius_m": float(centre_radius),
@@ -320,3 +314,49 @@ def _summary(traj, frame: int, centre_radius: float) -> dict:
     except (KeyError, ValueError) as exc:
         out["steady_state"] = {"evaluated": False, "error": str(exc)}
     return out
+
+
+def _frame_quantities(d: dict, center: tuple, radius: float):
+    """(p_k (N,), centre power density, max and min charge density) of a ``run_data`` frame:
+    field_vectors, particle_power, centre_power_density and charge_density_extremes with their
+    defaults, as ONE compiled program (a summary is a one-shot evaluation: XLA's backend
+    optimisation is switched off, which changes the code, not the arithmetic)."""
+    import numpy as np
+
+    from .profiles import particle_density, radial_distance
+
+    stored = d["field"] is not None
+    tip = d["tip"] if (d["tip"] is not None and d["geometry"] == "axisym") else None
+    uniform = d.get("uniform_field")
+    sp = np.asarray(d["species"])
+    kinds = sp[None, :] == np.unique(sp)[:, None]
+    geometry, kernel = d["geometry"], "cubic"
+
+    def program(x, v, q, h, alive, kinds, field, uni):
+        if stored:
+            E = field
+        else:
+            from .field import electric_field
+
+            E = electric_field(x, q, geometry=geometry, softening=d["softening"], kernel=d["kernel"],
+                               h=None if d["kernel"] is None else h, mask=alive)
+            if tip is not None:
+                from .field.external import point_charge
+
+                E = E + tip["charge"] * point_charge(1.0, tip["z"], tip["softening"]).field(x, "axisym")
+            if uni is not None:
+                E = E + uni[None, :]
+        p_k = jnp.where(alive, particle_power(q, v, E), 0.0)
+        dens = _centre_power_density(x, p_k, h, alive, center, radius, geometry, kernel, 257)
+        s_k = radial_distance(x, center, geometry)
+        per = jax.vmap(lambda sel: particle_density(s_k, q, h, kernel=kernel, mask=sel & alive))(kinds)
+        rho = jnp.sum(per, axis=0)
+        return p_k, dens, jnp.max(jnp.where(alive, rho, -jnp.inf)), jnp.min(jnp.where(alive, rho, jnp.inf))
+
+    args = (d["positions"], d["velocities"], d["charges"], d["h"], np.asarray(d["alive"], bool), kinds,
+            np.asarray(d["field"], float) if stored else None,
+            None if (stored or uniform is None) else np.asarray(uniform, float))
+    args = jax.tree_util.tree_map(jnp.asarray, args)
+    compiled = jax.jit(program).lower(*args).compile({"xla_backend_optimization_level": 0})
+    p_k, dens, q_max, q_min = compiled(*args)
+    return np.asarray(p_k), float(dens), float(q_max), float(q_min)

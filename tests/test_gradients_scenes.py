@@ -130,8 +130,9 @@ def _check(loss, names, theta0=None, modes=("reverse", "forward"), label=""):
 
 
 # scenes whose check costs > ~30 s of CPU (chemistry, the leader tip's momentum transport and
-# ring field): slow set; every other registered scene, including any added later, runs by default
-SLOW_SCENES = ("avalanche", "leader-tip")
+# ring field, the planar front's 585 sheets with chemistry): slow set; every other registered
+# scene, including any added later, runs by default
+SLOW_SCENES = ("avalanche", "leader-tip", "planar-front")
 
 
 # known failures, each with its reason (strict: the test fails once the scene is fixed, so the
