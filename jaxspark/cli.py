@@ -339,9 +339,31 @@ class _Progress:
         self.bar.close()
 
 
-def _install_signal_handlers():
-    def handler(signum, frame):  # noqa: ARG001
+class _SignalGate:
+    """SIGINT / SIGTERM raise _Interrupted, except while ``deferring`` (from the moment the
+    initial state exists until frame 0 and its checkpoint are on disk): then the signal is
+    remembered and raised by ``resume()``, so an interrupted run always leaves a file."""
+
+    def __init__(self):
+        self.deferring = False
+        self.pending: Optional[int] = None
+
+    def handler(self, signum, frame):  # noqa: ARG002
+        if self.deferring:
+            self.pending = self.pending or signum
+            return
         raise _Interrupted(signum)
+
+    def resume(self) -> None:
+        self.deferring = False
+        if self.pending is not None:
+            raise _Interrupted(self.pending)
+
+
+def _install_signal_handlers(handler=None):
+    if handler is None:
+        def handler(signum, frame):  # noqa: ARG001
+            raise _Interrupted(signum)
 
     old = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -438,6 +460,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     # before any array exists: float64 unless the scene file / flag asks for float32
     spec["run"].setdefault("precision", "float64")
     jax.config.update("jax_enable_x64", spec["run"]["precision"] == "float64")
+    gate = _SignalGate()
+    old_handlers = _install_signal_handlers(gate.handler)
     try:
         check_writable_path("checkpoint", jio.checkpoint_path(out))
         scene = build_scene(spec)
@@ -453,7 +477,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                 state0 = scene.initial_state()
             except ValueError as exc:
                 raise ConfigError(f"scene {spec['scene']!r}: {exc}") from None
+        gate.deferring = True  # a Ctrl-C from here waits until frame 0 is written
     except BaseException:
+        _restore_signal_handlers(old_handlers)
         if writer is not None:
             writer.close()
         raise
@@ -472,6 +498,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if done_before or (n_steps is not None and step0 >= n_steps) or (
                 t_end is not None and t0 >= t_end * (1 - 1e-12)):
             writer.close()
+            _restore_signal_handlers(old_handlers)
             print(f"{PROG}: {out} is already complete (t = {t0:.4g} s, step {step0}); "
                   "nothing to resume", file=sys.stderr)
             return EXIT_OK
@@ -488,7 +515,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     stop_reason = None
     interrupted: Optional[int] = None
     failure: Optional[Exception] = None
-    old_handlers = _install_signal_handlers()
 
     def checkpoint(state, carry) -> None:
         nonlocal last_ckpt_step
@@ -515,6 +541,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 write(state0, None)
                 last_state = state0
                 checkpoint(state0, None)
+            gate.resume()  # a Ctrl-C that came while frame 0 was being written ends the run here
             remaining = None if n_steps is None else n_steps - step0
             phase(f"compiling the step (the first frame includes it); Ctrl-C stops, "
                   f"`jaxspark run --resume {out}` continues")
@@ -570,6 +597,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"{PROG} run: error: {' '.join(str(failure).split())}", file=sys.stderr)
             return EXIT_USAGE if isinstance(failure, ConfigError) else EXIT_FAILURE
         raise failure
+    if last_state is None and interrupted is not None:  # a resumed run, before its next frame
+        print(f"{PROG}: interrupted at t = {t0:.4g} s, step {step0} before a new frame; {out} "
+              f"is as it was; continue with: jaxspark run --resume {out}", file=sys.stderr)
+        return 128 + interrupted
     if last_state is None:
         print(f"{PROG}: no frame was produced", file=sys.stderr)
         return EXIT_FAILURE

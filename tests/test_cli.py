@@ -728,6 +728,36 @@ def test_summary_merges_diagnostics(monkeypatch, capsys, tmp_path):
     assert s["max_speed_m_s"] == 5.0 and s["max_speed_cm_s"] == 500.0
 
 
+def test_signal_while_frame_0_is_written_leaves_a_resumable_file(fakes, capsys, tmp_path, monkeypatch):
+    """Ctrl-C after the initial state exists but before frame 0 is on disk (the signal arrives
+    inside the first H5MD append): the frame and its checkpoint are still written, then the
+    run ends with exit 130 and one line, and --resume continues the file."""
+    real_append = io.H5MDWriter.append
+    sent = []
+
+    def append(self, state, **kw):
+        if not sent:
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)  # the handler fires here
+        return real_append(self, state, **kw)
+
+    monkeypatch.setattr(io.H5MDWriter, "append", append)
+    out = str(tmp_path / "w.h5")
+    code, _, err = run_cli(["run", "walk", "--n-steps", "20", "--out", out, "--no-progress"], capsys)
+    assert code == 130, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "interrupted at t = 0 s, step 0" in err, err
+    traj = io.read_h5md(out)
+    np.testing.assert_array_equal(traj.step, [0])
+    assert traj.run_info["stop_reason"] == "interrupted (SIGINT)"
+    assert int(io.load_checkpoint(io.checkpoint_path(out)).state.step) == 0
+    monkeypatch.setattr(io.H5MDWriter, "append", real_append)
+    code, _, err = run_cli(["run", "--resume", out, "--no-progress"], capsys)
+    assert code == 0, err
+    assert io.read_h5md(out).step[-1] == 20
+
+
 def _start_run(args):
     """A real `jaxspark run` subprocess with SIGINT at its default (a background pytest may
     have inherited SIG_IGN), stderr piped line by line."""
