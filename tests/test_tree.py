@@ -8,8 +8,7 @@ field is white noise dominated by the nearest neighbours - the hardest case, hel
 stated bounds). Sizes are small (N = 1000 by default, 2000 in the slow acceptance tests: every
 tree level is stored densely, so one compiled program serves every theta and distribution of a
 test group); the acceptance runs (theta = 0.5 on every distribution, the leader-tip scene,
-axisym at the default order 4) are marked slow because the order-4 ring M2L alone compiles in
-~30 s of CPU.
+axisym at the default order 4) are marked slow.
 """
 
 from __future__ import annotations

@@ -18,10 +18,11 @@ centre s_B) and the target offset v (about the target cell centre t_A):
 with the ring moments M_alpha = sum_j q_j (-u_j)^alpha (in (a, z0)) and local coefficients in
 (r, z) of ``multipole`` (d = 2): moments, M2M, L2L and L2P are shared with the 3-D code, and
 d_t^beta d_s^alpha Phi = (-1)^alpha_z d_r^beta_r d_a^alpha_a d_dz^(beta_z + alpha_z) F.
-The derivatives of F up to order p are the Taylor coefficients of F(t + v; s + u) from truncated
-polynomial arithmetic in (u_r, u_a, u_z) (``ring_taylor``): S^2 and 4 a r are quadratics, 1/S^2,
-1/S and K(m) univariate series composed with them, K's Taylor coefficients from its AGM value and
-the hypergeometric ODE (series of K below m = 0.2); a few gathered products, no nested autodiff.
+The derivatives of F up to order p are the Taylor coefficients of F(r + u_r, a + u_a,
+dz + u_z) from truncated polynomial arithmetic in u (``ring_taylor``): S^2 and 4 a r are
+quadratics, 1/S^2, 1/S and K(m) univariate series composed with them, K's Taylor coefficients
+from its AGM value and the hypergeometric ODE (series of K below m = 0.2); a few gathered
+products, no nested autodiff.
 The error per interaction is O(((r_A + r_B)/|t_A - s_B|)^p) (tests/test_tree.py).
 """
 
