@@ -206,24 +206,30 @@ def field_vectors(d: dict):
 
     if d["field"] is not None:
         return np.asarray(d["field"], dtype=float)
+    uniform = d.get("uniform_field")
+    return np.asarray(_frame_field(d, jnp.asarray(d["positions"]), jnp.asarray(d["charges"]),
+                                   jnp.asarray(d["h"]), jnp.asarray(d["alive"]),
+                                   None if uniform is None else jnp.asarray(uniform, float)),
+                      dtype=float)
+
+
+def _frame_field(d: dict, x, q, h, alive, uniform):
+    """The step's field at x (traceable): own field (zero without space charge) + external."""
     from .field import electric_field
 
-    if not d.get("space_charge", True):
-        e = np.zeros(np.shape(d["positions"]), dtype=float)
+    if d.get("space_charge", True):
+        e = electric_field(x, q, geometry=d["geometry"], softening=d["softening"],
+                           kernel=d["kernel"], h=None if d["kernel"] is None else h, mask=alive)
     else:
-        e = np.asarray(electric_field(jnp.asarray(d["positions"]), jnp.asarray(d["charges"]),
-                                      geometry=d["geometry"], softening=d["softening"],
-                                      kernel=d["kernel"],
-                                      h=None if d["kernel"] is None else jnp.asarray(d["h"]),
-                                      mask=jnp.asarray(d["alive"])), dtype=float)
+        e = jnp.zeros_like(x)
     if d["tip"] is not None and d["geometry"] == "axisym":
         # the external point charge as the step applies it (jaxspark.field.external)
         from .field.external import point_charge
 
         unit = point_charge(1.0, d["tip"]["z"], d["tip"]["softening"])
-        e = e + d["tip"]["charge"] * np.asarray(unit.field(jnp.asarray(d["positions"]), "axisym"))
-    if d.get("uniform_field") is not None:  # the applied uniform field (e.g. the avalanche's)
-        e = e + np.asarray(d["uniform_field"], dtype=float)[None, :]
+        e = e + d["tip"]["charge"] * unit.field(x, "axisym")
+    if uniform is not None:  # the applied uniform field (e.g. the avalanche's)
+        e = e + uniform[None, :]
     return e
 
 
@@ -326,26 +332,13 @@ def _frame_quantities(d: dict, center: tuple, radius: float):
     from .profiles import particle_density, radial_distance
 
     stored = d["field"] is not None
-    tip = d["tip"] if (d["tip"] is not None and d["geometry"] == "axisym") else None
     uniform = d.get("uniform_field")
     sp = np.asarray(d["species"])
     kinds = sp[None, :] == np.unique(sp)[:, None]
     geometry, kernel = d["geometry"], "cubic"
 
     def program(x, v, q, h, alive, kinds, field, uni):
-        if stored:
-            E = field
-        else:
-            from .field import electric_field
-
-            E = electric_field(x, q, geometry=geometry, softening=d["softening"], kernel=d["kernel"],
-                               h=None if d["kernel"] is None else h, mask=alive)
-            if tip is not None:
-                from .field.external import point_charge
-
-                E = E + tip["charge"] * point_charge(1.0, tip["z"], tip["softening"]).field(x, "axisym")
-            if uni is not None:
-                E = E + uni[None, :]
+        E = field if stored else _frame_field(d, x, q, h, alive, uni)
         p_k = jnp.where(alive, particle_power(q, v, E), 0.0)
         dens = _centre_power_density(x, p_k, h, alive, center, radius, geometry, kernel, 257)
         s_k = radial_distance(x, center, geometry)
