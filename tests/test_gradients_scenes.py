@@ -32,6 +32,7 @@ SMALL = {
     "dielectric-relaxation": dict(radius_cells=2.0),
     "gaussian-drift": dict(n_per_axis=5),
     "leader-tip": dict(n=12),
+    "planar-front": dict(particles_per_efold=0.5),
 }
 DT = {"avalanche": 1e-11, "dielectric-relaxation": 1e-13, "gaussian-drift": 1e-11,
       "leader-tip": 1e-10}
@@ -129,16 +130,14 @@ def _check(loss, names, theta0=None, modes=("reverse", "forward"), label=""):
 
 
 # scenes whose check costs > ~30 s of CPU (chemistry, the leader tip's momentum transport and
-# ring field): slow set; every other registered scene, including any added later, runs by default
-SLOW_SCENES = ("avalanche", "leader-tip")
+# ring field, the planar front's 585 sheets with chemistry): slow set; every other registered
+# scene, including any added later, runs by default
+SLOW_SCENES = ("avalanche", "leader-tip", "planar-front")
 
 
 # known failures, each with its reason (strict: the test fails once the scene is fixed, so the
 # entry must then be removed)
-XFAIL_SCENES = {
-    "planar-front": "NaN derivatives through the 1-D slab step (forward mode: every entry; "
-                    "reverse: the field and rate multipliers); found when the scene was merged",
-}
+XFAIL_SCENES: dict = {}
 
 
 def _scene_param(n):
