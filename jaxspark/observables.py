@@ -10,5 +10,5 @@ OBSERVABLE_UNITS = {
     "mean_velocity": "m/s", "n_alive": "", "kinetic": "J", "thermal": "J", "vibrational": "J",
     "ledger_work": "J", "ledger_joule": "J", "ledger_loss": "J", "ledger_pressure_work": "J",
     "ledger_count_energy": "J", "ledger_smoothing_energy": "J", "ledger_outflow_energy": "J",
-    "outflow_charge": "C", "chemistry_counts": "", "ledger_residual": "J", "ledger_scale": "J",
+    "outflow_charge": "C", "chemistry_counts": "", "spawned": "", "ledger_residual": "J", "ledger_scale": "J",
 }

@@ -172,6 +172,39 @@ def _capacity_overflowed(carry) -> bool:
         return False
 
 
+def _flag(carry, name) -> bool:
+    f = carry.get(name) if isinstance(carry, dict) else None
+    if f is None:
+        return False
+    try:
+        return bool(f)
+    except jax.errors.ConcretizationTypeError:  # traced by grad: primal not available
+        return False
+
+
+def _grow_for_spawns(scene: Scene, state: State, carry, tries: int, max_tries: int):
+    """(grown State, its neighbour list) after spawned products found no free slot in a chunk
+    (jaxspark.products); ValueError naming the reactions and species when
+    Solver.spare_capacity is 0. Host function."""
+    from . import capacity
+    from .products import spawn_error
+    from .transport import scene_mechanism
+
+    spare = float(scene.solver.spare_capacity)
+    if spare <= 0:
+        raise ValueError(spawn_error(scene, scene_mechanism(scene),
+                                     np.asarray(carry.get("spawn_need", []), bool)))
+    if tries > max_tries:
+        raise RuntimeError(f"spawned products still find no free slot after {tries} "
+                           f"enlargements (step {int(state.step)})")
+    n = state.positions.shape[0]
+    grown = capacity.grow(state, factor=1.0 + spare)
+    _log.info("spawned reaction products overflowed the %d slots in the chunk from step %d: "
+              "State grown to %d slots, chunk recomputed", n, int(state.step),
+              grown.positions.shape[0])
+    return grown, make_step(scene).neighbors(grown)
+
+
 def grow_tree_capacity(scene: Scene, state: State) -> Scene:
     """``scene`` with Solver.tree_capacity enlarged after an overflow: at least what the tree
     needs at ``state`` (a concrete evaluation grows its lists until they fit), and twice the
@@ -236,11 +269,20 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
     step_stop = jnp.asarray(np.iinfo(np.int32).max if n_steps is None else step0 + int(n_steps),
                             jnp.int32)
     fn = _compiled_chunk(dyn, n_blocks, k)
+    if dyn.has_chemistry and dyn.solver.chemistry_coupling == "kernel_local":
+        from .products import check_scene
+
+        check_scene(dyn, state, dyn_params, stepper.environment(state, dyn_params, nbrs))
     warned = False
     while True:
         tries = 0
         while True:
             (new, nbrs_new, carry_new), obs = fn(state, dyn_params, nbrs, carry, t_stop, step_stop)
+            if _flag(carry_new, "spawn_overflow"):
+                tries += 1
+                state, nbrs = _grow_for_spawns(dyn, state, carry_new, tries, max_reallocations)
+                stepper = make_step(dyn)
+                continue
             if _field_overflowed(carry_new):
                 tries += 1
                 if tries > max_reallocations:
@@ -343,7 +385,8 @@ def simulate(scene: Scene, params=None, *, t_end: Optional[float] = None,
     obs = rows[0] if len(rows) == 1 else {
         k: jnp.concatenate([r[k] for r in rows], axis=0) for k in rows[0]}
     totals = {k: last.carry[k] for k in dg.LEDGER_TERMS + ("outflow_charge", "outflow_counts",
-                                                          "chemistry_counts")}
+                                                          "chemistry_counts", "spawned")
+              if k in last.carry}
     return Result(state=last.state, observables=obs, totals=totals, stop_reason=last.stop_reason,
                   n_steps=int(last.state.step))
 

@@ -73,6 +73,13 @@ def init_carry(scene: Scene, state: State) -> dict:
     carry["charge0"] = dg.total_charge(scene, state)
     carry["field_overflow"] = jnp.asarray(False)
     carry["capacity_overflow"] = jnp.asarray(False)
+    carry["spawned"] = zs
+    carry["spawn_overflow"] = jnp.asarray(False)
+    if scene.has_chemistry and scene.solver.chemistry_coupling == "kernel_local":
+        from .products import spawn_pairs
+        from .transport import scene_mechanism
+
+        carry["spawn_need"] = jnp.zeros((len(spawn_pairs(scene_mechanism(scene))),), bool)
     return carry
 
 
@@ -97,6 +104,8 @@ def accumulate(carry: dict, info: StepInfo) -> dict:
     out = dict(carry)
     for k in dg.LEDGER_TERMS + ("outflow_charge", "outflow_counts", "chemistry_counts"):
         out[k] = carry[k] + getattr(info, k)
+    if "spawned" in carry and info.spawned is not None:
+        out["spawned"] = carry["spawned"] + info.spawned
     out["block_work"] = carry["block_work"] + info.work
     out["block_joule"] = carry["block_joule"] + info.joule
     out["block_loss"] = carry["block_loss"] + info.loss
@@ -140,6 +149,7 @@ def observe(scene: Scene, state: State, info: StepInfo, carry: dict) -> dict:
         "vibrational": stored["vibrational"],
         "outflow_charge": carry["outflow_charge"],
         "chemistry_counts": carry["chemistry_counts"],
+        "spawned": carry.get("spawned", jnp.zeros_like(carry["chemistry_counts"])),
     }
     for ob in scene.observers:
         obs[ob.name] = ob(scene, state)
@@ -172,7 +182,13 @@ def _guard(state, new, info, carry, step_stop, faults: bool):
         cov = jax.lax.stop_gradient(jnp.asarray(info.capacity_overflow) & run)
         if "capacity_overflow" in carry:
             carry["capacity_overflow"] = carry["capacity_overflow"] | cov
-        bad = bad | ovf | cov
+        # spawned products without a free slot freeze it too; the driver grows the State
+        spv = jax.lax.stop_gradient(jnp.asarray(info.spawn_overflow) & run)
+        if "spawn_overflow" in carry:
+            carry["spawn_overflow"] = carry["spawn_overflow"] | spv
+            if info.spawn_need is not None and "spawn_need" in carry:
+                carry["spawn_need"] = carry["spawn_need"] | (info.spawn_need & spv)
+        bad = bad | ovf | cov | spv
         carry["fault_step"] = jnp.where(bad, state.step.astype(jnp.int32), carry["fault_step"])
         carry["fault_quantity"] = jnp.where(bad, q, carry["fault_quantity"])
         carry["fault_particle"] = jnp.where(bad, p, carry["fault_particle"])

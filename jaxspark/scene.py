@@ -298,6 +298,9 @@ class Solver:
     theta). The driver grows it automatically when a chunk's tree lists overflow.
     refinement: None or a :class:`jaxspark.refine.Refinement` (adaptive splitting / merging of
     particles every ``refinement.every`` steps; the driver grows the state's spare slots).
+    spare_capacity: when spawned reaction products ("kernel_local") find no free slot, the
+    driver grows the State to (1 + spare_capacity) x its size and recomputes the chunk; 0: no
+    growth, such a reaction is an error naming it and its species (jaxspark.products).
     """
 
     field_method: str = "direct"
@@ -324,6 +327,7 @@ class Solver:
     safety: Safety = field(default_factory=Safety)
     tree_capacity: Optional[Any] = None
     refinement: Optional[Any] = None
+    spare_capacity: float = 1.0
 
     def __post_init__(self):
         if self.refinement is not None:
@@ -347,6 +351,7 @@ class Solver:
         if self.chemistry_coupling not in CHEMISTRY_COUPLINGS:
             raise _err("Solver.chemistry_coupling", self.chemistry_coupling, f"one of {CHEMISTRY_COUPLINGS}")
         _check_nonneg("Solver.softening", self.softening)
+        _check_nonneg("Solver.spare_capacity", self.spare_capacity)
         _check_pos("Solver.theta", self.theta)
         _check_pos("Solver.h_eta", self.h_eta)
         if not float(self.h_max_factor) >= 1.0:

@@ -55,7 +55,10 @@ class StepInfo(NamedTuple):
     field_overflow (bool): the tree field's interaction lists overflowed (its field is NaN; the
     driver grows Solver.tree_capacity and recomputes the chunk);
     capacity_overflow (bool): a refinement pass found too few free slots (the driver grows the
-    state, jaxspark.refine.grown_state, and recomputes the chunk).
+    state, jaxspark.refine.grown_state, and recomputes the chunk); spawned (S,): particles
+    spawned by reaction products ("kernel_local" coupling, jaxspark.products); spawn_overflow
+    (bool): spawned products found no free slot (the driver grows the State and recomputes);
+    spawn_need (P,) bool: which (species, host) pairs of jaxspark.products.spawn_pairs spawned.
     """
 
     dt: Float[Array, ""]
@@ -74,6 +77,9 @@ class StepInfo(NamedTuple):
     overflow: Bool[Array, ""]
     field_overflow: Any = False
     capacity_overflow: Any = False
+    spawned: Any = None
+    spawn_overflow: Any = False
+    spawn_need: Any = None
 
 
 class Env(NamedTuple):
@@ -446,7 +452,13 @@ def dt_limits(scene: Scene, state: State, env: Env, params, t_stop: Float[ArrayL
         dt_acc = jnp.maximum(jnp.sqrt(_safe_div(h, amag)), _safe_div(h * nu, amag))
         lim["acceleration"] = sf.acceleration * _masked_min(dt_acc, tab.is_mom)
     if scene.needs_density and scene.space_charge:
-        lim["dielectric"] = sf.dielectric * _masked_min(_safe_div(1.0, env.rate_dielectric), state.alive)
+        if scene.has_chemistry:
+            from .chemistry_coupling import reactive_dielectric_dt
+
+            dt_d = reactive_dielectric_dt(scene, state, env, params, sf.dielectric)
+            lim["dielectric"] = _masked_min(dt_d, state.alive)
+        else:
+            lim["dielectric"] = sf.dielectric * _masked_min(_safe_div(1.0, env.rate_dielectric), state.alive)
     if scene.has_diffusion:
         D = tr.species_diffusion(scene, params, state.species, env.E_abs, N_gas)
         lim["diffusion"] = sf.diffusion * _masked_min(_safe_div(h * h, D), state.alive)
@@ -504,7 +516,8 @@ def _zero_ledger(scene, dtype):
     z = jnp.zeros((), dtype)
     zs = jnp.zeros((scene.n_species,), dtype)
     return dict(work=z, joule=z, loss=z, pressure_work=z, count_energy=z, smoothing_energy=z,
-                outflow_energy=z, outflow_charge=zs, outflow_counts=zs, chemistry_counts=zs)
+                outflow_energy=z, outflow_charge=zs, outflow_counts=zs, chemistry_counts=zs,
+                spawned=zs)
 
 
 def _add(a, b):
@@ -710,7 +723,7 @@ def chemistry_stage(scene: Scene, state: State, env: Env, params, dt):
         own_new = jnp.take_along_axis(new, state.species[:, None], axis=1)[:, 0]
         dc = jnp.where(state.alive, (own_new - own_old) * env.volume, 0.0)
     elif sv.chemistry_coupling == "kernel_local":
-        dc = _conservative_changes(scene, mech, state, env, amounts, host_kernel=True)
+        return _local_products_stage(scene, mech, state, env, params, amounts)
     else:
         dc = _conservative_changes(scene, mech, state, env, amounts)
     tab = _tables(scene, state, params)
@@ -721,6 +734,39 @@ def chemistry_stage(scene: Scene, state: State, env: Env, params, dt):
     onehot = (state.species[:, None] == jnp.arange(scene.n_species)[None, :])
     ledger["chemistry_counts"] = jnp.sum(jnp.where(onehot, dc[:, None], 0.0), axis=0)
     return state._replace(counts=counts), ledger
+
+
+def _local_products_stage(scene, mech, state, env, params, amounts):
+    """chemistry_stage of the "kernel_local" coupling (jaxspark.products): products within the
+    host's support, spawned from free slots where no carrier is there."""
+    from . import products
+
+    dtype = state.positions.dtype
+    dc, spawn, info = products.local_changes(scene, mech, state, env.volume, amounts,
+                                             _pairs(env.nbrs))
+    tab = _tables(scene, state, params)
+    counts = state.counts + dc
+    ledger = _zero_ledger(scene, dtype)
+    dabs = jnp.abs(counts) - jnp.abs(state.counts)
+    e_spec = _specific_energy(tab, state)
+    onehot = (state.species[:, None] == jnp.arange(scene.n_species)[None, :])
+    changes = jnp.sum(jnp.where(onehot, dc[:, None], 0.0), axis=0)
+    new = products.apply_spawns(state._replace(counts=counts), spawn)
+    slots, amt, sp = spawn
+    if slots.shape[0]:
+        placed = slots < state.positions.shape[0]
+        got = jnp.where(placed, amt, 0.0)
+        changes = changes + jax.ops.segment_sum(got, sp, num_segments=scene.n_species)
+        T_new = jnp.repeat(state.gas_temperature, slots.shape[0] // state.positions.shape[0])
+        e_new = jnp.sum(got * 1.5 * K_BOLTZMANN * T_new)
+    else:
+        e_new = jnp.zeros((), dtype)
+    ledger["count_energy"] = jnp.sum(jnp.where(state.alive, dabs * e_spec, 0.0)) + e_new
+    ledger["chemistry_counts"] = changes
+    ledger["spawned"] = info.spawned
+    ledger["spawn_overflow"] = info.overflow
+    ledger["spawn_need"] = info.need
+    return new, ledger
 
 
 def _reaction_hosts(mech) -> tuple:
@@ -735,51 +781,12 @@ def _reaction_hosts(mech) -> tuple:
     return tuple(hosts)
 
 
-def _host_kernel_sums(scene, state, env):
-    """(gather, scatter) for the "kernel_local" coupling: weights w_kl = W(|x_k - x_l|, h_k) of
-    the host k's own kernel (no self pair). gather(vals, mask_l) (N, m): sum over species-mask
-    particles l of w_kl vals_l at every k; scatter(coef, mask_k) (N, m): sum over hosts k in the
-    mask of coef_k w_kl at every l (the exact transpose, so totals are kept to round-off)."""
-    from .geometry import kernel_dim
-    from .kernels import get_kernel
-
-    if scene.geometry == "axisym":
-        raise ValueError("Solver.chemistry_coupling: 'kernel_local' is not available in axisym "
-                         "(rings); use 'conservative'")
-    pairs = _pairs(env.nbrs)
-    n = state.positions.shape[0]
-    K = get_kernel(scene.solver.sph_kernel)
-    a = jnp.clip(pairs[0], 0, n - 1).astype(jnp.int32)
-    b = jnp.clip(pairs[1], 0, n - 1).astype(jnp.int32)
-    valid = (pairs[0] < n) & (pairs[1] < n) & (pairs[0] >= 0) & (pairs[1] >= 0)
-    valid = valid & state.alive[a] & state.alive[b]
-    r = _norm(state.positions[a] - state.positions[b])
-    w = jnp.where(valid, K.w(r, state.h[a], kernel_dim(scene.geometry)), 0.0)
-    seg_a = jnp.where(valid, a, n)
-    seg_b = jnp.where(valid, b, n)
-
-    def gather(vals, mask_l):
-        wl = jnp.where(mask_l[b], w, 0.0)
-        return jax.ops.segment_sum(wl[:, None] * vals[b], seg_a, num_segments=n)
-
-    def scatter(coef, mask_k):
-        wk = jnp.where(mask_k[a], w, 0.0)
-        return jax.ops.segment_sum(wk[:, None] * coef[a], seg_b, num_segments=n)
-
-    return gather, scatter
-
-
-def _conservative_changes(scene, mech, state, env, amounts, host_kernel=False):
+def _conservative_changes(scene, mech, state, env, amounts):
     """Count changes (N,) from per-reaction amounts xi (N, R) m^-3, each reaction counted once
     at its host species' particles and scattered onto the other species with normalised kernel
-    weights (see jaxspark.scene.Solver.chemistry_coupling); ``host_kernel``: the weights are
-    the host's own kernel W(|x_k - x_l|, h_k), so products stay within the host's support."""
+    weights (see jaxspark.scene.Solver.chemistry_coupling)."""
     eng = _engine()
-    if host_kernel:
-        gather, scatter = _host_kernel_sums(scene, state, env)
-        pg = None
-    else:
-        pg = _geometry_at(scene, state, env)
+    pg = _geometry_at(scene, state, env)
     nu = np.asarray(mech.stoichiometry)  # (S, R)
     hosts = _reaction_hosts(mech)
     S, R = nu.shape
@@ -799,8 +806,7 @@ def _conservative_changes(scene, mech, state, env, amounts, host_kernel=False):
             cols.append(jnp.where(masks[s][:, None], vals, 0.0))
         allv = jnp.concatenate(cols, axis=-1)
         # each column is 0 off its species, so one pass serves every species mask
-        got = (gather(allv, state.alive) if host_kernel
-               else eng.interpolate_from(pg, allv, ones))
+        got = eng.interpolate_from(pg, allv, ones)
         norms = {s: got[:, 2 * i: 2 * i + 2] for i, s in enumerate(norm_species)}
     # an event needs a carrier of every other species it changes
     feasible = jnp.ones_like(ev, dtype=bool)
@@ -840,8 +846,7 @@ def _conservative_changes(scene, mech, state, env, amounts, host_kernel=False):
         # the interpolation at l sums V_k vals_k W_lk over hosts k: a gather that is the
         # transpose of the normalised scatter, so sum_l of what arrives equals what left
         allv = jnp.concatenate(cols, axis=-1)
-        got = (scatter(allv, state.alive) if host_kernel
-               else eng.interpolate_from(pg, allv, ones))
+        got = eng.interpolate_from(pg, allv, ones)
         for i, s in enumerate(targets):
             recv = got[:, 2 * i] + jnp.abs(c) * got[:, 2 * i + 1]
             dc = dc + jnp.where(masks[s], recv, 0.0)
@@ -956,6 +961,7 @@ def make_step_fn(scene: Scene):
         dt = limits[limiter]
         active = (dt > 0) & (state.time < t_stop)
         dt = jnp.where(active, dt, 0.0)
+        spawn_flags = {}
         if not scene.has_chemistry:
             new, ledger, nbrs, fo = _stage(scene, state, env0, params, dt, nbrs)
             field_overflow = env0.field_overflow | fo
@@ -964,8 +970,13 @@ def make_step_fn(scene: Scene):
             nbrs = _maybe_update(scene, nbrs, s1.positions, s1.alive)
             env1 = environment(scene, s1, params, nbrs)
             s2, l2 = chemistry_stage(scene, s1, env1, params, dt)
-            # chemistry changes counts only: s2 has s1's positions, h, alive and list
-            env2 = environment(scene, s2, params, nbrs, pairs=env1.pairs)
+            spawn_flags = {k: l2.pop(k) for k in ("spawn_overflow", "spawn_need") if k in l2}
+            if spawn_flags:  # spawned particles: a new list and pair geometry
+                nbrs = _maybe_update(scene, nbrs, s2.positions, s2.alive)
+                env2 = environment(scene, s2, params, nbrs)
+            else:
+                # chemistry changes counts only: s2 has s1's positions, h, alive and list
+                env2 = environment(scene, s2, params, nbrs, pairs=env1.pairs)
             new, l3, nbrs, fo3 = _stage(scene, s2, env2, params, 0.5 * dt, nbrs)
             ledger = _add(_add(l1, l2), l3)
             field_overflow = (env0.field_overflow | fo1 | env1.field_overflow
@@ -975,9 +986,10 @@ def make_step_fn(scene: Scene):
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, state)
         ledger = {k: jnp.where(active, v, jnp.zeros_like(v)) for k, v in ledger.items()}
         overflow = jnp.asarray(False) if nbrs is None else _overflowed(nbrs)
+        spawn_flags = {k: jnp.where(active, v, jnp.zeros_like(v)) for k, v in spawn_flags.items()}
         info = StepInfo(dt=dt, limiter=limiter, dt_limits=limits, overflow=overflow,
                         field_overflow=jnp.asarray(field_overflow),
-                        capacity_overflow=capacity_overflow, **ledger)
+                        capacity_overflow=capacity_overflow, **ledger, **spawn_flags)
         return new, nbrs, info
 
     return step

@@ -128,3 +128,92 @@ def test_float32_stiff_chemistry_at_default_float32_tolerance():
     """The default float32 tolerance (rtol 1e-4) holds: error <= 10 rtol (observed 1.2 rtol)."""
     loose = sa.float32_stiff_chemistry(jnp.float32, 1e-4)
     assert loose["fail_fraction"] == 0.0 and loose["error_over_rtol"] <= 10.0, loose
+
+
+# ---------------------------------------------------------------------------------------------
+# chemistry coupled with space charge (issue 19)
+# ---------------------------------------------------------------------------------------------
+_R0 = 1e9      # 1/s: initial dielectric relaxation rate e n0 mu / eps0
+_NU = 5e9      # 1/s: ionisation rate (constant, e -> 2e + M+)
+_MU = 0.04     # m^2/(V s)
+
+
+def _growing_plasma(drift_scheme="explicit", dt_fixed=None, n_sheets=40):
+    """1-D slab of electron sheets (drift, mu = 0.04) between immobile M+ sheets, neutral but for a
+    1 % sinusoidal electron perturbation, no applied field; ionisation at a constant rate
+    nu = 5 R0 multiplies both (exponential chemistry, no chemistry limiter)."""
+    from jaxspark import units
+    from jaxspark.chemistry.mechanism import Constant, Mechanism, Reaction, Species
+    from jaxspark.scene import ExternalField, Gas, ParticleSpecies, Scene, Solver, Transport
+    from jaxspark.state import make_state
+
+    mech = Mechanism((Species("e", -1, units.ELECTRON_MASS), Species("M+", 1, 28.85 * units.AMU)),
+                     (Reaction(("e",), ("e", "e", "M+"), Constant(_NU), "ionization"),),
+                     name="constant_ionisation")
+    n0 = _R0 * units.EPS0 / (units.ELEMENTARY_CHARGE * _MU)
+    a = 1e-4
+    x = (np.arange(n_sheets) + 0.5) * a
+    L = n_sheets * a
+    ne = n0 * (1.0 + 0.01 * np.sin(2 * np.pi * x / L))
+    counts = np.concatenate([ne * a, np.full(n_sheets, n0 * a)])
+    pos = np.concatenate([x, x + 0.5 * a])[:, None]  # ion sheets between the electrons
+    sp = np.concatenate([np.zeros(n_sheets), np.ones(n_sheets)]).astype(np.int32)
+
+    def init(scene, key):
+        return make_state(pos, counts, geometry="1d", species=sp, h=1.3 * a, key=key)
+
+    scene = Scene(name="growing-plasma", geometry="1d", domain=((-L, 2 * L),),
+                  species=(ParticleSpecies("e", -1, units.ELECTRON_MASS,
+                                           Transport(motion="drift", mobility=_MU)),
+                           ParticleSpecies("M+", 1, 28.85 * units.AMU, Transport(motion="immobile"))),
+                  initial=init, external=ExternalField(), space_charge=True, chemistry=mech,
+                  gas=Gas(number_density=2.5e25),
+                  solver=Solver(field_kernel=None, chemistry_method="exponential",
+                                chemistry_substeps=1, chemistry_coupling="kernel_local",
+                                limit_chemistry=False, drift_scheme=drift_scheme,
+                                dt_fixed=dt_fixed),
+                  t_end=1e-8)
+    return scene
+
+
+def _perturbation_history(scene, n_steps):
+    """(max |E| at the particles after each step [V/m] over its initial value, dt of each
+    step [s])."""
+    from jaxspark.step import make_step
+
+    st = scene.initial_state()
+    stepper = make_step(scene)
+    params = scene.default_params()
+    nbrs = stepper.neighbors(st)
+    E0 = float(np.max(np.asarray(stepper.environment(st, params, nbrs).E_abs)))
+    E, dts = [], []
+    for _ in range(n_steps):
+        st, nbrs, info = stepper.step(st, params, nbrs)
+        env = stepper.environment(st, params, nbrs)
+        E.append(float(np.max(np.asarray(env.E_abs)[np.asarray(st.alive)])))
+        dts.append(float(info.dt))
+    return np.array(E) / E0, np.array(dts)
+
+
+def test_chemistry_growing_conductivity_explicit_fails_reactive_limit_and_semi_implicit_hold():
+    """Ionisation at nu = 5 R0 multiplies the conductivity by e^(nu dt) within a step. Today's
+    dielectric limit dt R0 = 0.5 (the conductivity at the step's start) gives the second
+    explicit drift half-step tau R = 0.25 e^2.5 = 3.0 > 2: within 3 steps the perturbation's
+    field exceeds 10x what the ionisation alone makes of it, E0 e^(nu t) (observed 48x at the
+    second step). The reactive limit dt (R0 e^(nu dt) + nu) = 0.5 (its first step checked
+    against scipy's root of that equation) keeps it at most E0 e^(nu t) over 5 steps (observed
+    0.80: relaxation at the rate R works against the growth). The semi-implicit drift
+    (mu / (1 + tau R), R after the chemistry stage) at the failing step stays within 2x
+    (observed <= 1.3x over 4 steps)."""
+    from scipy.optimize import brentq
+
+    bad, dts_bad = _perturbation_history(_growing_plasma(dt_fixed=0.5 / _R0), 3)
+    assert np.max(bad / np.exp(_NU * np.cumsum(dts_bad))) > 10.0, bad
+    ok, dts = _perturbation_history(_growing_plasma(), 5)
+    dt_ref = brentq(lambda t: t * (_R0 * math.exp(_NU * t) + _NU) - 0.5, 1e-15, 0.5 / _R0)
+    assert dts[0] == pytest.approx(dt_ref, rel=0.05)  # edge sheets: SPH density a little off
+    ratio = ok / np.exp(_NU * np.cumsum(dts))
+    assert np.all(ratio <= 1.05), ratio
+    semi, dts = _perturbation_history(_growing_plasma("semi_implicit", dt_fixed=0.5 / _R0), 4)
+    ratio = semi / np.exp(_NU * np.cumsum(dts))
+    assert np.all(ratio <= 2.0), ratio
