@@ -1,0 +1,174 @@
+"""Reaction products where the reaction happens (jaxspark.products, chemistry_coupling
+"kernel_local"): placement within the host's support, spawning from free slots, growth of the
+State when none is left, ledgers, bad input."""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import jax
+import numpy as np
+import pytest
+
+import jaxspark
+from jaxspark import units
+from jaxspark.chemistry.mechanism import Constant, Mechanism, Reaction, Species
+from jaxspark.scene import ExternalField, Gas, ParticleSpecies, Scene, Solver, Transport
+from jaxspark.state import make_state
+
+NU = 2e9  # 1/s
+
+
+def _mech():
+    return Mechanism((Species("e", -1, units.ELECTRON_MASS), Species("M+", 1, 28.85 * units.AMU)),
+                     (Reaction(("e",), ("e", "e", "M+"), Constant(NU), "ionization"),),
+                     name="constant_ionisation")
+
+
+@dataclass(frozen=True)
+class _Init:
+    """Electron sheets on [0, L]; M+ sheets only on [0, L/2] (the electrons beyond have no
+    carrier within their support); ``free`` dead slots appended."""
+
+    n: int = 20
+    free: int = 0
+
+    def __call__(self, scene, key):
+        a = 1e-4
+        xe = (np.arange(self.n) + 0.5) * a
+        xi = xe[: self.n // 2] + 0.25 * a
+        pos = np.concatenate([xe, xi, np.zeros(self.free)])[:, None]
+        c = np.concatenate([np.full(self.n, 1e10), np.full(len(xi), 1e10), np.zeros(self.free)])
+        sp = np.concatenate([np.zeros(self.n), np.ones(len(xi)), np.ones(self.free)]).astype(np.int32)
+        alive = np.concatenate([np.ones(self.n + len(xi), bool), np.zeros(self.free, bool)])
+        return make_state(pos, c, geometry="1d", species=sp, h=1.3 * a, alive=alive, key=key)
+
+
+def _scene(free=0, spare=1.0, mech=None, species=("e", "M+")):
+    sp = {"e": ParticleSpecies("e", -1, units.ELECTRON_MASS, Transport(motion="drift", mobility=0.04)),
+          "M+": ParticleSpecies("M+", 1, 28.85 * units.AMU, Transport(motion="immobile"))}
+    return Scene(name="spawn-slab", geometry="1d", domain=((-1e-2, 1e-2),),
+                 species=tuple(sp[s] for s in species), initial=_Init(20, free),
+                 external=ExternalField.uniform((-1e6,)), space_charge=True,
+                 chemistry=mech or _mech(), gas=Gas(number_density=2.5e25),
+                 solver=Solver(field_kernel=None, chemistry_method="exponential",
+                               chemistry_substeps=1, chemistry_coupling="kernel_local",
+                               limit_chemistry=False, spare_capacity=spare),
+                 t_end=2e-10, chunk_steps=5, observe_every=1)
+
+
+@functools.lru_cache(maxsize=None)
+def _run_with_free_slots():
+    scene = _scene(free=10)
+    return scene, jaxspark.simulate(scene, n_steps=5)
+
+
+def test_products_spawn_where_no_carrier_and_ledgers_close():
+    """The 8 electrons farther than their support 2 h from the last M+ sheet spawn M+
+    particles at their own positions (from 10 free slots, counted in the ``spawned``
+    observable), once: the spawned ones carry their later products; the other electrons' M+
+    goes onto M+ sheets within their support. Each species' count ledger (counts now - at start =
+    chemistry_counts - outflow) and the charge close to 1e-12 relative."""
+    scene, res = _run_with_free_slots()
+    st = res.state
+    obs = res.observables
+    spawned = np.asarray(obs["spawned"])[-1]
+    assert spawned[1] == 8 and spawned[0] == 0
+    st0 = scene.initial_state()
+    sp, alive = np.asarray(st.species), np.asarray(st.alive)
+    new = alive & ~np.asarray(st0.alive)
+    x0 = np.asarray(st0.positions[:, 0])
+    xe0 = x0[np.asarray(st0.species) == 0]
+    xi0 = x0[(np.asarray(st0.species) == 1) & np.asarray(st0.alive)]
+    # spawned at the hosts' positions: the electrons beyond 2 h of the last M+ sheet
+    xs = np.sort(np.asarray(st.positions[:, 0])[new])
+    hosts = np.sort(xe0[xe0 - xi0.max() > 2.0 * float(st0.h[0])])
+    assert np.all(sp[new] == 1) and len(xs) == len(hosts) == 8
+    # at the host at mid-step (the Strang split: after half a drift step; mu E dt / 2 < 0.1 h)
+    assert np.allclose(xs, hosts, rtol=0, atol=0.1 * float(st0.h[0]))
+    tot0 = np.array([np.asarray(st0.counts)[np.asarray(st0.species) == s].sum() for s in (0, 1)])
+    tot1 = np.array([np.asarray(st.counts)[alive & (sp == s)].sum() for s in (0, 1)])
+    made = np.asarray(res.totals["chemistry_counts"])
+    out = np.asarray(res.totals["outflow_counts"])
+    assert np.allclose(tot1 - tot0, made - out, rtol=1e-12, atol=1e-12 * tot1.max())
+    assert made[1] == pytest.approx(made[0], rel=1e-12)  # e -> 2e + M+: one M+ per electron
+    q = np.asarray(obs["net_charge"])
+    q0 = units.ELEMENTARY_CHARGE * (tot0[1] - tot0[0])  # the initial excess of electrons
+    assert np.abs(q - q0).max() < 1e-12 * units.ELEMENTARY_CHARGE * tot1.sum()
+
+
+def test_spawn_overflow_grows_the_state_and_recomputes():
+    """No free slot at the start: the driver grows the State (spare_capacity 1: x2 slots) and
+    recomputes the chunk; the run matches one started with enough free slots."""
+    grown = jaxspark.simulate(_scene(free=0), n_steps=5)
+    ref = _run_with_free_slots()[1]
+    assert grown.state.positions.shape[0] == 2 * 30
+    for s in (0, 1):
+        a = np.asarray(grown.state.counts)[np.asarray(grown.state.alive) & (np.asarray(grown.state.species) == s)].sum()
+        b = np.asarray(ref.state.counts)[np.asarray(ref.state.alive) & (np.asarray(ref.state.species) == s)].sum()
+        assert a == pytest.approx(b, rel=1e-10)
+    assert np.asarray(grown.observables["spawned"])[-1][1] == 8
+
+
+def test_zero_spare_capacity_is_an_error_naming_reaction_and_species():
+    with pytest.raises(ValueError, match=r"'ionization'.*'M\+'.*spare_capacity"):
+        jaxspark.simulate(_scene(free=0, spare=0.0), n_steps=5)
+
+
+def test_mechanism_species_missing_from_the_scene():
+    """air_analytic's attachment makes M-, which an (e, M+) scene lacks."""
+    with pytest.raises(ValueError, match=r"'attachment'.*\['M-'\]"):
+        jaxspark.simulate(_scene(free=10, mech="air_analytic"), n_steps=1)
+
+
+def test_non_finite_rate_is_an_error_naming_the_reaction():
+    scene = _scene(free=10)
+    params = scene.default_params()
+    params["chemistry"] = jax.tree_util.tree_map(lambda v: v + np.inf, params["chemistry"])
+    with pytest.raises(ValueError, match=r"'ionization'.*finite number >= 0"):
+        jaxspark.simulate(scene, params, n_steps=1)
+
+
+def test_negative_rate_is_refused():
+    with pytest.raises(ValueError, match="ionization.*>= 0"):
+        Mechanism(_mech().species, (Reaction(("e",), ("e", "e", "M+"), Constant(-1.0), "ionization"),))
+
+
+def test_axisym_products_within_host_support():
+    """Leader-tip multi state (axisym rings, n = 200): one attaching electron ring k at a time
+    (all other electrons emptied): the M- it makes lands within its own support 2 h_k and their
+    count-weighted centroid within h_k of it (the ledger over 6 hosts), or on a spawned ring at
+    x_k; the M- made equals the electron's loss to 1e-12."""
+    from jaxspark.step import chemistry_stage, make_step
+
+    scene = jaxspark.scenes.get("leader-tip", model="multi", n=200)
+    st = scene.initial_state()
+    sp = np.asarray(st.species)
+    e = np.flatnonzero(sp == 0)
+    stepper = make_step(scene)
+    params = scene.default_params()
+    nbrs = stepper.neighbors(st)
+    rng = np.random.default_rng(0)
+    hosts = rng.choice(e, size=6, replace=False)
+    x = np.asarray(st.positions)
+    for k in hosts:
+        c = np.asarray(st.counts).copy()
+        c[e] = 0.0
+        c[k] = 1e12
+        s = st._replace(counts=st.counts.at[:].set(c))
+        env = stepper.environment(s, params, nbrs)
+        new, led = chemistry_stage(scene, s, env, params, 1e-10)
+        n_new = np.asarray(new.counts)
+        alive_new = np.asarray(new.alive)
+        dc = np.where(np.asarray(s.alive), n_new - c, 0.0)
+        ions = (np.asarray(new.species) == 2) & alive_new
+        made = np.where(ions, np.where(np.asarray(s.alive), dc, n_new), 0.0)
+        lost = -dc[k]
+        assert lost > 0 and made.sum() == pytest.approx(lost, rel=1e-12)
+        pos_new = np.asarray(new.positions)
+        d = np.linalg.norm(pos_new - x[k], axis=1)
+        h = float(st.h[k])
+        assert d[np.abs(made) > 1e-12 * made.sum()].max() <= 2.0 * h * (1 + 1e-12)
+        centroid = np.linalg.norm((made[:, None] * pos_new).sum(0) / made.sum() - x[k])
+        assert centroid <= h, (k, centroid / h)
