@@ -286,10 +286,17 @@ def test_multi_scene_and_registry():
     sc = scenes.get("leader-tip", model="multi", n=60, seed=1)
     assert sc.species_names == ("e", "M+", "M-") and sc.chemistry == "air_morrow_lowke"
     st = sc.initial_state()
-    assert st.positions.shape == (60, 2) and np.all(np.asarray(st.counts) > 0)
+    alive = np.asarray(st.alive)
+    # 60 particles and 30 free slots for spawned products
+    assert st.positions.shape == (90, 2) and alive.sum() == 60
+    assert np.all(np.asarray(st.counts)[alive] > 0)
+    # seed electrons inside the ionisation zone (4 of the 60), the rest outside it
+    zone = lt.avalanche_zone(sc.initial.physics)
+    rho = np.hypot(*np.asarray(st.positions).T)
+    e = alive & (np.asarray(st.species) == 0)
+    assert np.sum(e & (rho < zone.r_edge)) == 4
     hash(sc)
-    # a few steps (the multi-species run blows up near 10 ns, issue 19: not stepped that far):
-    # finite, and every reaction conserves charge, so the total charge is unchanged
+    # a few steps: finite, and every reaction conserves charge, so the total charge is unchanged
     from jaxspark import simulate
 
     fin = simulate(sc, n_steps=3, state=st).state
@@ -599,3 +606,18 @@ def test_cli_summary_prints_every_issue_quantity(summary_file, capsys):
     assert out["energy_ledger"]["relative_residual"] == pytest.approx(1e-16)
     assert out["charge_ledger"]["relative_residual"] < 1e-12
     assert out["mean_steps_per_particle"] == 20.0
+
+
+def test_multi_sample_with_seed_electrons_inside_the_zone(zone):
+    """zone_electrons = 5 of 60: five electrons inside the screened zone edge, carrying together
+    the seeds n_s (4/3) pi (r_edge^3 - a^3) (item 3 of the derivation; 1e-3: the grid); the
+    other electrons outside it as before."""
+    s = lt.sample_particles(jax.random.PRNGKey(2), zone, 60, model="multi", zone_electrons=5)
+    sp = np.asarray(s.species)
+    c = np.asarray(s.counts)
+    rho = np.hypot(*np.asarray(s.positions).T)
+    inside = (sp == 0) & (rho < zone.r_edge)
+    assert inside.sum() == 5 and sp.size == 60
+    seeds = 1e9 * 4.0 / 3.0 * np.pi * (zone.r_edge**3 - zone.tip_radius**3)
+    assert c[inside].sum() == pytest.approx(seeds, rel=1e-3)
+    assert c[(sp == 0) & ~inside].sum() == pytest.approx(zone.shell_integral(zone.n_e), rel=1e-10)

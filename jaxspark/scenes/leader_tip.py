@@ -42,6 +42,7 @@ __all__ = [
     "TipPhysics",
     "AvalancheZone",
     "avalanche_zone",
+    "zone_seed_density",
     "ionisation_radius",
     "tip_from_potential",
     "breakdown_field",
@@ -406,16 +407,25 @@ def _split_counts(totals: np.ndarray, n: int) -> np.ndarray:
     return m
 
 
+def zone_seed_density(zone: AvalancheZone) -> np.ndarray:
+    """The seed electrons inside the ionisation zone [m^-3] on zone.rho: n_s where E > E_k
+    (dS/drho / (4 pi rho^2), docs/scenes/leader_tip.md item 3), 0 elsewhere."""
+    d = np.gradient(zone.seeds, zone.rho)
+    return np.where(zone.rho <= zone.r_edge, np.maximum(d, 0.0) / (4.0 * np.pi * zone.rho**2), 0.0)
+
+
 def sample_particles(key, zone: AvalancheZone, n: int, *, model: str = "net",
                      weight: str = "charged", exact_charge: bool = True, h_eta: float = 1.2,
-                     tip=TIP_POSITION) -> ParticleSample:
+                     tip=TIP_POSITION, zone_electrons: int = 0) -> ParticleSample:
     """Place ``n`` model particles for ``zone`` (see the module docstring, items 6-7).
 
     model "net": one species (index 0) carrying signed net elementary charges;
     model "multi": species 0 = electrons, 1 = positive ions, 2 = negative ions, n split in
     proportion to their total numbers (at least one particle per species present), each
     placed with its own density as the weight (so all particles of a species carry the same
-    count, total_s / n_s).
+    count, total_s / n_s). ``zone_electrons`` (multi) of the n are electrons placed inside the
+    ionisation zone with the seed density (:func:`zone_seed_density`) as the weight, each
+    carrying (its integral) / zone_electrons.
     """
     if int(n) != n or int(n) < 1:
         raise _err("n", n, "an integer >= 1 (number of model particles)")
@@ -434,13 +444,19 @@ def sample_particles(key, zone: AvalancheZone, n: int, *, model: str = "net",
         per = np.array([n])
     else:
         weights = [zone.n_e, zone.n_pos, zone.n_neg]
-        per = _split_counts(np.array([zone.shell_integral(d) for d in weights]), n)
+        nz = int(zone_electrons)
+        if nz < 0 or nz >= n - 2:
+            raise _err("zone_electrons", zone_electrons, f"an integer in [0, n - 3] (n = {n})")
+        per = _split_counts(np.array([zone.shell_integral(d) for d in weights]), n - nz)
+        if nz:
+            weights.append(zone_seed_density(zone))
+            per = np.concatenate([per, [nz]])
     cdfs, totals = zip(*(_ball_cdf(zone, w) for w in weights))
     totals = np.array(totals)
     if not np.all(totals[per > 0] > 0):
         raise ValueError("weight: the sampling weight integrates to zero; nothing to place")
     safe = np.where(totals > 0, totals, 1.0)
-    table = np.repeat(np.arange(len(weights)), per).astype(np.int32)
+    table = np.repeat(np.arange(len(weights)), per).astype(np.int32)  # population index
     pos, rho, n_model = _place(
         key, jnp.asarray(table), jnp.asarray(zone.rho, f),
         jnp.asarray(np.stack(cdfs) / safe[:, None], f),
@@ -458,9 +474,10 @@ def sample_particles(key, zone: AvalancheZone, n: int, *, model: str = "net",
         charges = e * counts
     else:
         counts = jnp.asarray((totals / np.maximum(per, 1))[table], f)
-        charges = e * jnp.asarray(np.array([-1.0, 1.0, -1.0])[table], f) * counts
+        charges = e * jnp.asarray(np.array([-1.0, 1.0, -1.0, -1.0])[table], f) * counts
     h = h_eta * n_model ** (-1.0 / 3.0)
-    return ParticleSample(positions=pos, species=jnp.asarray(table), counts=counts,
+    species = np.array([0, 1, 2, 0])[table] if model == "multi" else table
+    return ParticleSample(positions=pos, species=jnp.asarray(species, jnp.int32), counts=counts,
                           charges=charges, h=h, model_density=n_model)
 
 
@@ -560,18 +577,27 @@ class LeaderTipInitial:
     h_eta: float = 1.2
     fitted_charge: float = 0.0
     fit_rel_rms: float = 0.0
+    zone_electrons: int = 0
+    spare: int = 0
 
     def sample(self, key) -> ParticleSample:
         return sample_particles(key, avalanche_zone(self.physics), self.n, model=self.model,
                                 weight=self.weight, exact_charge=self.exact_charge,
-                                h_eta=self.h_eta)
+                                h_eta=self.h_eta, zone_electrons=self.zone_electrons)
 
     def __call__(self, scene: Scene, key) -> State:
+        """The sampled particles, then ``spare`` free slots (alive False, counts 0: room for
+        spawned reaction products, jaxspark.products)."""
         s = self.sample(key)
         gas = scene.gas
-        return make_state(np.asarray(s.positions), np.asarray(s.counts), geometry="axisym",
-                          species=np.asarray(s.species), temperature=gas.temperature,
-                          gas_temperature=gas.temperature, h=np.asarray(s.h), key=key)
+        m = int(self.spare)
+        pos, cnt, spc, h = (np.asarray(a) for a in (s.positions, s.counts, s.species, s.h))
+        src = np.arange(m) % pos.shape[0]
+        alive = np.concatenate([np.ones(pos.shape[0], bool), np.zeros(m, bool)])
+        return make_state(np.concatenate([pos, pos[src]]), np.concatenate([cnt, 0.0 * cnt[src]]),
+                          geometry="axisym", species=np.concatenate([spc, spc[src]]),
+                          temperature=gas.temperature, gas_temperature=gas.temperature,
+                          h=np.concatenate([h, h[src]]), alive=alive, key=key)
 
 
 def state_and_params(scene: Scene, key, params=None):
@@ -661,8 +687,16 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
                     dt_max=float(dt_max) if dt_max > 0 else float(steady_window) / 10.0)
     steady = SteadyState(power_rtol=float(power_rtol), velocity_rtol=float(velocity_rtol),
                          window=float(steady_window))
+    if model == "multi":
+        # products where the reaction happens (spawned from free slots where no carrier is near)
+        solver = dataclasses.replace(solver, chemistry_coupling="kernel_local")
+    # multi: seed electrons inside the ionisation zone (1 in 20 particles, at least 4), and
+    # n / 2 free slots for spawned products (the driver grows them when they run out)
+    zone_e = max(4, int(n) // 20) if model == "multi" else 0
+    spare = int(n) // 2 if model == "multi" else 0
     init = LeaderTipInitial(n=int(n), model=model, weight=weight, exact_charge=bool(exact_charge),
-                            physics=physics, h_eta=solver.h_eta)
+                            physics=physics, h_eta=solver.h_eta, zone_electrons=zone_e,
+                            spare=spare)
     sample = init.sample(jax.random.PRNGKey(int(seed)))
     if model == "net":
         # No limiter can bind below dt_max here: the dielectric relaxation time of the largest
@@ -682,7 +716,8 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
                              tip_softening=tip_soft)
     init = LeaderTipInitial(n=init.n, model=model, weight=weight, exact_charge=init.exact_charge,
                             physics=physics, h_eta=init.h_eta,
-                            fitted_charge=fit.charge, fit_rel_rms=fit.rel_rms)
+                            fitted_charge=fit.charge, fit_rel_rms=fit.rel_rms,
+                            zone_electrons=zone_e, spare=spare)
     return Scene(
         name="leader-tip",
         geometry="axisym",
