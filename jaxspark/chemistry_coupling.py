@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from . import transport as tr
 from .units import ELEMENTARY_CHARGE, EPS0
 
-__all__ = ["conductivity_growth_rate", "reactive_dielectric_dt"]
+__all__ = ["conductivity_growth_rate", "reactive_dielectric_dt", "own_growth_rate"]
 
 
 def conductivity_growth_rate(scene, state, env, params):
@@ -71,3 +71,25 @@ def reactive_dielectric_dt(scene, state, env, params, safety: float, iterations:
         fp = 1.0 + dt * R * gp * jnp.exp(x) / jnp.where(ok, lam, 1.0)
         dt = jnp.exp(jnp.log(dt) - f / fp)
     return jnp.where(ok, dt, inf)
+
+
+def own_growth_rate(scene, state, env, params):
+    """|d S_s / d n_s| at every particle's own species s [1/s]: the rate at which its count grows
+    or decays exponentially (ionisation - attachment - recombination ...), the chemistry
+    limiter of the "kernel_local" coupling. Production from the other species (linear in time,
+    integrated exactly by the exponential and Rosenbrock paths) does not bind, so a particle
+    with a tiny count fed by its neighbours does not stall the step."""
+    import jax
+
+    mech = tr.scene_mechanism(scene)
+    n = state.positions.shape[0]
+    dtype = state.positions.dtype
+    N_gas = jnp.full((n,), scene.gas.number_density, dtype)
+    onehot = (state.species[:, None] == jnp.arange(scene.n_species)[None, :]).astype(dtype)
+
+    def src(d):
+        return mech.source(d, env.E_abs, N_gas, state.gas_temperature, None,
+                           params.get("chemistry"))
+
+    _, dS = jax.jvp(src, (env.densities,), (onehot,))
+    return jnp.abs(jnp.sum(dS * onehot, axis=-1))

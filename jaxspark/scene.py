@@ -289,8 +289,12 @@ class Solver:
     conserves the total charge to round-off; an event with no carrier of a needed species within
     the support is not made); "kernel_local": as "conservative", but the weights are the
     host particle's own kernel W(|x_k - x_l|, h_k), so a reaction's products land within its
-    host's support (not in the product particles' supports); limit_chemistry: include the
-    chemistry time-step limit;
+    host's support (not in the product particles' supports), and where no particle of a
+    product species is there the product becomes a new particle at the host's position, from
+    a free slot (jaxspark.products; every geometry); its chemistry limiter is the own-species
+    growth rate |dS_s/dn_s|; limit_chemistry: include the chemistry time-step limit (with
+    chemistry and space charge the dielectric limit also resolves the conductivity the
+    chemistry makes within the step, jaxspark.chemistry_coupling);
     smoothing: the paper's SPH smoothing of velocity and field;
     dt_fixed: a fixed time step [s] (no limiters; used for gradients and stability studies);
     dt_max: an upper bound [s]; safety: :class:`Safety`; tree_capacity: static interaction-list

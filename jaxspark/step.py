@@ -463,7 +463,12 @@ def dt_limits(scene: Scene, state: State, env: Env, params, t_stop: Float[ArrayL
         D = tr.species_diffusion(scene, params, state.species, env.E_abs, N_gas)
         lim["diffusion"] = sf.diffusion * _masked_min(_safe_div(h * h, D), state.alive)
     if scene.has_chemistry and sv.limit_chemistry:
-        rel = _chemistry_relative_rate(scene, state, env, params)
+        if sv.chemistry_coupling == "kernel_local":
+            from .chemistry_coupling import own_growth_rate
+
+            rel = own_growth_rate(scene, state, env, params)
+        else:
+            rel = _chemistry_relative_rate(scene, state, env, params)
         lim["chemistry"] = sf.chemistry * sv.chemistry_substeps * _masked_min(_safe_div(1.0, rel), state.alive)
     lim["dt_max"] = jnp.asarray(sv.dt_max, dtype)
     finite_any = jnp.isfinite(jnp.min(jnp.stack([lim[k] for k in LIMITERS if k != "t_end"])))
