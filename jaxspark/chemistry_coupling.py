@@ -8,13 +8,15 @@ tau R < 2. Chemistry changes sigma within the step: at particle k it grows at th
     g_k = sum_s |z_s| mu_s S_s / sum_s |z_s| mu_s n_s        [1/s]   (S_s = dn_s/dt, chemistry)
 
 so over dt the conductivity the drift sees after the chemistry stage is R_k e^(g_k dt). The
-limit resolves both that growth and the charge growth itself:
+limit resolves the relaxation at the conductivity the step ends with:
 
-    dt_k (R_k e^(g_k+ dt_k) + g_k+) = safety,    g_k+ = max(g_k, 0)
+    dt_k R_k e^(g_k+ dt_k) = safety,    g_k+ = max(g_k, 0)
 
-solved for dt_k by Newton on ln(dt) (monotone, four iterations from the growth-free value).
-With Solver.drift_scheme "semi_implicit" the drift (mu / (1 + tau R) with R after the
-chemistry stage) is stable for any tau R, and only the growth term binds: dt_k = safety / g_k+.
+solved for dt_k by Newton on ln(dt) (monotone, six iterations from the growth-free value;
+g dt is capped at 700). The charge growth of the particle itself is resolved by the chemistry
+limiter (for "kernel_local": the own-species growth rate, :func:`own_growth_rate`). With
+Solver.drift_scheme "semi_implicit" the drift (mu / (1 + tau R) with R after the chemistry
+stage) is stable for any tau R and this limit does not apply (inf).
 """
 
 from __future__ import annotations
@@ -52,23 +54,22 @@ def conductivity_growth_rate(scene, state, env, params):
     return g, R
 
 
-def reactive_dielectric_dt(scene, state, env, params, safety: float, iterations: int = 4):
+def reactive_dielectric_dt(scene, state, env, params, safety: float, iterations: int = 6):
     """Per-particle limit dt_k [s] (inf where nothing binds): see the module docstring."""
-    g, _ = conductivity_growth_rate(scene, state, env, params)
-    gp = jnp.maximum(g, 0.0)
     R = env.rate_dielectric
     inf = jnp.asarray(jnp.inf, R.dtype)
     if scene.solver.drift_scheme == "semi_implicit":
-        return jnp.where(gp > 0, safety / jnp.where(gp > 0, gp, 1.0), inf)
-    lam0 = R + gp
-    ok = lam0 > 0
-    dt = jnp.where(ok, safety / jnp.where(ok, lam0, 1.0), 1.0)
-    # f(u) = ln(dt) + ln(R e^(g dt) + g) - ln(safety), u = ln dt: f' = 1 + dt R g e^(g dt) / lam
+        return jnp.full_like(R, inf)
+    g, _ = conductivity_growth_rate(scene, state, env, params)
+    gp = jnp.maximum(g, 0.0)
+    ok = R > 0
+    Rs = jnp.where(ok, R, 1.0)
+    dt = safety / Rs
+    # f(u) = u + ln R + min(g e^u, 700) - ln(safety), u = ln dt: f' = 1 + g dt (below the cap)
     for _ in range(int(iterations)):
-        x = jnp.minimum(gp * dt, 700.0)
-        lam = R * jnp.exp(x) + gp
-        f = jnp.log(dt) + jnp.log(jnp.where(ok, lam, 1.0)) - jnp.log(safety)
-        fp = 1.0 + dt * R * gp * jnp.exp(x) / jnp.where(ok, lam, 1.0)
+        x = gp * dt
+        f = jnp.log(dt) + jnp.log(Rs) + jnp.minimum(x, 700.0) - jnp.log(safety)
+        fp = 1.0 + jnp.where(x < 700.0, x, 0.0)
         dt = jnp.exp(jnp.log(dt) - f / fp)
     return jnp.where(ok, dt, inf)
 

@@ -200,9 +200,9 @@ def test_chemistry_growing_conductivity_explicit_fails_reactive_limit_and_semi_i
     dielectric limit dt R0 = 0.5 (the conductivity at the step's start) gives the second
     explicit drift half-step tau R = 0.25 e^2.5 = 3.0 > 2: within 3 steps the perturbation's
     field exceeds 10x what the ionisation alone makes of it, E0 e^(nu t) (observed 48x at the
-    second step). The reactive limit dt (R0 e^(nu dt) + nu) = 0.5 (its first step checked
-    against scipy's root of that equation) keeps it at most E0 e^(nu t) over 5 steps (observed
-    0.80: relaxation at the rate R works against the growth). The semi-implicit drift
+    second step). The reactive limit dt R0 e^(nu dt) = 0.5 (its first step checked
+    against scipy's root of that equation) keeps it within 1.5 E0 e^(nu t) over 5 steps
+    (observed 0.80-1.21, not growing over 12 steps). The semi-implicit drift
     (mu / (1 + tau R), R after the chemistry stage) at the failing step stays within 2x
     (observed <= 1.3x over 4 steps)."""
     from scipy.optimize import brentq
@@ -210,10 +210,10 @@ def test_chemistry_growing_conductivity_explicit_fails_reactive_limit_and_semi_i
     bad, dts_bad = _perturbation_history(_growing_plasma(dt_fixed=0.5 / _R0), 3)
     assert np.max(bad / np.exp(_NU * np.cumsum(dts_bad))) > 10.0, bad
     ok, dts = _perturbation_history(_growing_plasma(), 5)
-    dt_ref = brentq(lambda t: t * (_R0 * math.exp(_NU * t) + _NU) - 0.5, 1e-15, 0.5 / _R0)
+    dt_ref = brentq(lambda t: t * _R0 * math.exp(_NU * t) - 0.5, 1e-15, 0.5 / _R0, xtol=1e-22)
     assert dts[0] == pytest.approx(dt_ref, rel=0.05)  # edge sheets: SPH density a little off
     ratio = ok / np.exp(_NU * np.cumsum(dts))
-    assert np.all(ratio <= 1.05), ratio
+    assert np.all(ratio <= 1.5), ratio
     semi, dts = _perturbation_history(_growing_plasma("semi_implicit", dt_fixed=0.5 / _R0), 4)
     ratio = semi / np.exp(_NU * np.cumsum(dts))
     assert np.all(ratio <= 2.0), ratio
