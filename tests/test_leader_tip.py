@@ -621,3 +621,45 @@ def test_multi_sample_with_seed_electrons_inside_the_zone(zone):
     seeds = 1e9 * 4.0 / 3.0 * np.pi * (zone.r_edge**3 - zone.tip_radius**3)
     assert c[inside].sum() == pytest.approx(seeds, rel=1e-3)
     assert c[(sp == 0) & ~inside].sum() == pytest.approx(zone.shell_integral(zone.n_e), rel=1e-10)
+
+
+def _multi_run(n, t_end, zone_electrons):
+    from jaxspark import simulate
+    import jaxspark.scenes as scenes
+
+    sc = scenes.get("leader-tip", model="multi", n=n, zone_electrons=zone_electrons)
+    st = sc.initial_state()
+    res = simulate(sc, t_end=t_end, state=st)
+    return sc, st, res
+
+
+def _charge(sc, s):
+    z = np.array([sp.charge_number for sp in sc.species], float)
+    return (z[np.asarray(s.species)] * np.asarray(s.counts) * np.asarray(s.alive)).sum()
+
+
+def test_multi_short_window_with_space_charge_and_chemistry():
+    """Multi-species tip (n = 60, electrons outside the zone edge) for 3 ns with the
+    "kernel_local" coupling and the reactive dielectric limit: finite, the step stays above
+    1e-11 s (it collapsed to 5e-15 s near 10 ns in the old scheme), the total charge is
+    unchanged to 1e-9 of the particles' |charge| and the power stays below 1e6 W (observed
+    4.8e4 - 6e4 W; the old scheme reached 3.7e15 W)."""
+    sc, st, res = _multi_run(60, 3e-9, 0)
+    fin = res.state
+    assert float(fin.time) == pytest.approx(3e-9, rel=1e-9)
+    assert np.all(np.isfinite(np.asarray(fin.counts)))
+    assert np.min(np.asarray(res.observables["dt"])[:-1]) > 1e-11
+    qabs = np.abs(np.asarray(st.counts)).sum()
+    assert abs(_charge(sc, fin) - _charge(sc, st)) <= 1e-9 * qabs
+    assert np.max(np.abs(np.asarray(res.observables["power"]))) < 1e6
+
+
+@pytest.mark.slow
+def test_multi_n200_runs_to_t_end():
+    """n = 200 (electrons outside the zone edge) to t_end = 125 ns without blow-up (observed:
+    816 steps, dielectric-limited dt ~1.5e-10 s, power 4.6e3 W at the end, at most 6.9e4 W)."""
+    sc, st, res = _multi_run(200, 1.25e-7, 0)
+    assert float(res.state.time) == pytest.approx(1.25e-7, rel=1e-9)
+    assert np.max(np.abs(np.asarray(res.observables["power"]))) < 1e6
+    qabs = np.abs(np.asarray(st.counts)).sum()
+    assert abs(_charge(sc, res.state) - _charge(sc, st)) <= 1e-9 * qabs
