@@ -661,7 +661,7 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
                softening: float = 0.0, field_kernel: str = "cubic", field_method: str = "auto",
                power_rtol: float = 0.05, velocity_rtol: float = 0.02,
                steady_window: float = 1.0e-8, dt_max: float = 0.0,
-               motion: str = "momentum", zone_electrons: int = -1) -> Scene:
+               motion: str = "momentum", zone_electrons: int = 0) -> Scene:
     """Leader tip in air (the paper's case): negative tip charge, derived avalanche zone, n = 46.
 
     dt_max [s]: upper bound on the time step; 0 (default) means steady_window / 10, so the
@@ -671,7 +671,9 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
     motion (net model): "momentum" (default; eq. 2 with the ion mass and drag, plus the energy
     equation eq. 3) or "drift" (the local-field limit of eq. 2; with the energy equation).
     zone_electrons (multi): how many of the n particles are seed electrons inside the
-    ionisation zone (-1: max(4, n / 20); 0: none, the electrons only outside the zone edge).
+    ionisation zone (-1: max(4, n / 20); 0, the default: none, the electrons only outside the
+    zone edge). With zone electrons the multi model still runs away (at ~0.4 ns at n = 200,
+    docs/benchmarks/leader_tip_multi.json); without them it runs to 125 ns at n = 200.
     """
     if model not in ("net", "multi"):
         raise _err("model", model, "'net' (one net-charge species) or 'multi' (e, M+, M-)")
@@ -692,10 +694,10 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
     if model == "multi":
         # products where the reaction happens (spawned from free slots where no carrier is near)
         solver = dataclasses.replace(solver, chemistry_coupling="kernel_local")
-    # multi: seed electrons inside the ionisation zone (1 in 20 particles, at least 4), and
+    # multi: optional seed electrons inside the ionisation zone (-1: 1 in 20 particles, at least 4), and
     # n / 2 free slots for spawned products (the driver grows them when they run out)
     if int(zone_electrons) != zone_electrons or zone_electrons < -1:
-        raise _err("zone_electrons", zone_electrons, "-1 (default), 0 or a number of particles")
+        raise _err("zone_electrons", zone_electrons, "-1 (n / 20, at least 4), 0 (default) or a number of particles")
     zone_e = (max(4, int(n) // 20) if zone_electrons < 0 else int(zone_electrons)) if model == "multi" else 0
     spare = int(n) // 2 if model == "multi" else 0
     init = LeaderTipInitial(n=int(n), model=model, weight=weight, exact_charge=bool(exact_charge),
