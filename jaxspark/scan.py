@@ -73,6 +73,9 @@ def init_carry(scene: Scene, state: State) -> dict:
     carry["charge0"] = dg.total_charge(scene, state)
     carry["field_overflow"] = jnp.asarray(False)
     carry["capacity_overflow"] = jnp.asarray(False)
+    if scene.electrodes:  # charge absorbed per electrode: cumulative and per block
+        ze = jnp.zeros((len(scene.electrodes),), dtype)
+        carry.update(electrode_charge=ze, block_electrode_charge=ze)
     return carry
 
 
@@ -101,6 +104,9 @@ def accumulate(carry: dict, info: StepInfo) -> dict:
     out["block_joule"] = carry["block_joule"] + info.joule
     out["block_loss"] = carry["block_loss"] + info.loss
     out["block_time"] = carry["block_time"] + info.dt
+    if "electrode_charge" in carry:
+        out["electrode_charge"] = carry["electrode_charge"] + info.electrode_charge
+        out["block_electrode_charge"] = carry["block_electrode_charge"] + info.electrode_charge
     ran = (info.dt > 0).astype(jnp.int32)
     out["block_limiters"] = carry["block_limiters"].at[info.limiter].add(ran)
     return out
@@ -109,8 +115,9 @@ def accumulate(carry: dict, info: StepInfo) -> dict:
 def reset_block(carry: dict) -> dict:
     """carry with the per-block sums set to zero (start of a block)."""
     out = dict(carry)
-    for k in _BLOCK_KEYS:
-        out[k] = jnp.zeros_like(carry[k])
+    for k in _BLOCK_KEYS + ("block_electrode_charge",):
+        if k in carry:
+            out[k] = jnp.zeros_like(carry[k])
     return out
 
 
@@ -141,6 +148,9 @@ def observe(scene: Scene, state: State, info: StepInfo, carry: dict) -> dict:
         "outflow_charge": carry["outflow_charge"],
         "chemistry_counts": carry["chemistry_counts"],
     }
+    if "electrode_charge" in carry:  # per electrode (Scene.electrodes order)
+        obs["electrode_charge"] = carry["electrode_charge"]
+        obs["electrode_current"] = rate(carry["block_electrode_charge"])
     for ob in scene.observers:
         obs[ob.name] = ob(scene, state)
     for k in dg.LEDGER_TERMS:

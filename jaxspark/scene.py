@@ -51,7 +51,7 @@ __all__ = [
 MOTIONS = ("drift", "momentum", "immobile")
 MOBILITY_MODELS = ("morrow_lowke", "air_analytic")
 DIFFUSION_MODELS = ("morrow_lowke", "air_analytic")
-FIELD_METHODS = ("direct", "tree", "auto")
+FIELD_METHODS = ("direct", "tree", "auto", "mesh")
 FIELD_KERNELS = (None, "plummer", "cubic", "wendland_c2")
 TRANSPORT_INTEGRATORS = ("euler", "midpoint")
 DRIFT_SCHEMES = ("explicit", "semi_implicit")
@@ -267,7 +267,12 @@ class Safety:
 class Solver:
     """Numerical choices (all static).
 
-    field_method: "direct" | "tree" | "auto"; theta: tree opening angle;
+    field_method: "direct" | "tree" | "auto" | "mesh" (a Scene with a ``boundary``: "auto"
+    means "mesh", the particle-mesh field with the electrodes; "direct" / "tree" are free space
+    and refused there); mesh: (n0, n1) cells along r / x and intervals along z / y of the mesh
+    field; mesh_h_max: the largest smoothing length the mesh deposit uses [m] (h is clipped to
+    [largest mesh spacing, mesh_h_max] for the mesh only; None: 4 largest spacings; sets the
+    static stencil); theta: tree opening angle;
     softening: the paper's alpha [m] for the pair field; field_kernel: None | "plummer" |
     "cubic" | "wendland_c2" (charge smeared over the kernel with the particles' h);
     sph_kernel: kernel of SPH sums; adapt_h: h_k = h_eta (1/N_k)^(1/d) of the particle's own
@@ -301,6 +306,8 @@ class Solver:
     """
 
     field_method: str = "direct"
+    mesh: Optional[tuple] = None
+    mesh_h_max: Optional[float] = None
     theta: float = 0.5
     softening: float = 0.0
     field_kernel: Optional[str] = "cubic"
@@ -347,6 +354,14 @@ class Solver:
         if self.chemistry_coupling not in CHEMISTRY_COUPLINGS:
             raise _err("Solver.chemistry_coupling", self.chemistry_coupling, f"one of {CHEMISTRY_COUPLINGS}")
         _check_nonneg("Solver.softening", self.softening)
+        if self.mesh is not None:
+            m = tuple(self.mesh)
+            if len(m) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+                                      and v >= 4 for v in m):
+                raise _err("Solver.mesh", self.mesh, "(n0, n1): two integers >= 4")
+            object.__setattr__(self, "mesh", tuple(int(v) for v in m))
+        if self.mesh_h_max is not None:
+            object.__setattr__(self, "mesh_h_max", _check_pos("Solver.mesh_h_max", self.mesh_h_max))
         _check_pos("Solver.theta", self.theta)
         _check_pos("Solver.h_eta", self.h_eta)
         if not float(self.h_max_factor) >= 1.0:
@@ -383,9 +398,13 @@ class Scene:
     the step compiles plus a :class:`jaxspark.setup.Setup` (how a run starts and ends).
 
     name; geometry "3d" | "2d" | "axisym"; domain: ((lo, hi), ...) one pair per coordinate [m]
-    (axisym: the first pair is r, with lo = 0 the symmetry axis). Boundaries are open: a
-    particle that leaves the box is masked (alive = False) and its charge tallied as outflow;
-    in axisym a particle crossing r = 0 is reflected (r -> -r, v_r -> -v_r).
+    (axisym: the first pair is r, with lo = 0 the symmetry axis). Without a ``boundary`` the
+    sides are open: a particle that leaves the box is masked (alive = False) and its charge
+    tallied as outflow; in axisym a particle crossing r = 0 is reflected (r -> -r, v_r -> -v_r).
+    boundary: None or a ``jaxspark.field.Boundary`` with the domain as its box: the field is
+    the particle-mesh field with its electrodes (``Solver.mesh``), and particles reaching a
+    Dirichlet side are absorbed by that electrode, Neumann sides reflect, open sides let
+    particles out (jaxspark.walls).
     species: tuple of :class:`ParticleSpecies` (State.species indexes it).
     observe_every K: observables every K steps; chunk_steps: steps per compiled chunk (a
     multiple of K); description: one paragraph for users (not compiled).
@@ -413,6 +432,7 @@ class Scene:
     chunk_steps: int = 100
     description: str = ""
     observers: tuple = ()
+    boundary: Optional[Any] = None
     setup: Setup = field(default_factory=Setup)
 
     def __init__(self, name: str, geometry: str, domain: tuple, species: tuple,
@@ -424,7 +444,7 @@ class Scene:
                  reference: Optional[Callable] = None, description: str = "", *,
                  setup: Optional[Setup] = None, stop: Optional[tuple] = None,
                  observers: tuple = (), plot_observables: Optional[tuple] = None,
-                 plot_references: Optional[tuple] = None):
+                 plot_references: Optional[tuple] = None, boundary: Optional[Any] = None):
         if setup is None:
             setup = Setup()
         elif not isinstance(setup, Setup):
@@ -442,7 +462,7 @@ class Scene:
                      ("chemistry", chemistry), ("solver", Solver() if solver is None else solver),
                      ("observe_every", observe_every), ("chunk_steps", chunk_steps),
                      ("description", description), ("observers", observers),
-                     ("setup", setup)):
+                     ("boundary", boundary), ("setup", setup)):
             object.__setattr__(self, k, v)
         self.__post_init__()
 
@@ -561,6 +581,7 @@ class Scene:
                 raise _err("Scene.observers", ob, "hashable callables (scene, state) -> array "
                            "with str attributes name and unit")
         object.__setattr__(self, "observers", obs)
+        self._check_boundary(dom)
         if not callable(self.initial):
             raise _err("Scene.initial", self.initial, "a callable (scene, key) -> State")
         try:
@@ -568,6 +589,55 @@ class Scene:
         except TypeError as exc:
             raise _err("Scene.observers", self.observers,
                        f"hashable callables (e.g. frozen dataclasses): {exc}") from None
+
+    def _check_boundary(self, dom) -> None:
+        """A ``boundary`` must be a jaxspark.field.Boundary of the scene's geometry whose box is
+        the domain; its field is the mesh field (Solver.mesh given; "auto" or "mesh")."""
+        sv = self.solver
+        if self.boundary is None:
+            if sv.field_method == "mesh":
+                raise _err("Solver.field_method", "mesh", "a Scene with a boundary "
+                           "(Scene(boundary=jaxspark.field.Boundary(...))) for 'mesh'")
+            return
+        from .field.boundary import Boundary
+        from .field.mesh import check_solver_support
+
+        b = self.boundary
+        if not isinstance(b, Boundary):
+            raise _err("Scene.boundary", b, "None or a jaxspark.field.Boundary")
+        if b.geometry != self.geometry:
+            raise _err("Scene.boundary", b.geometry, f"a Boundary of the scene's geometry {self.geometry!r}")
+        if any(abs(a - c) > 1e-12 * max(1.0, abs(c)) for p, q in zip(b.box, dom) for a, c in zip(p, q)):
+            raise _err("Scene.boundary", b.box, f"a box equal to Scene.domain {dom}")
+        if sv.field_method in ("direct", "tree"):
+            raise _err("Solver.field_method", sv.field_method,
+                       "'auto' or 'mesh' in a Scene with a boundary (direct / tree are free space "
+                       "and cannot impose the electrodes)")
+        if sv.mesh is None:
+            raise _err("Solver.mesh", None, "(n0, n1) mesh cells for the field of a Scene with a boundary")
+        check_solver_support(b)
+        b.check_mesh(sv.mesh)
+        if sv.field_kernel not in ("cubic", "wendland_c2"):
+            raise _err("Solver.field_kernel", sv.field_kernel,
+                       "'cubic' or 'wendland_c2' (the mesh deposits with a compact kernel)")
+        if self.external.is_on:
+            raise _err("Scene.external", self.external.kind, "no ExternalField in a Scene with a "
+                       "boundary (the applied field follows from the electrode potentials)")
+        if sv.softening != 0.0:
+            raise _err("Solver.softening", sv.softening, "0 with a boundary (the mesh smooths with the kernel)")
+
+    @property
+    def electrodes(self) -> tuple:
+        """Names of the Dirichlet sides of ``boundary`` (the electrodes; () without one), in the
+        order of StepInfo.electrode_charge and the electrode observables."""
+        if self.boundary is None:
+            return ()
+        return tuple(n for n, k, _ in self.boundary.sides if k == "dirichlet")
+
+    @property
+    def uses_mesh(self) -> bool:
+        """The step's field is the particle-mesh field of ``boundary``."""
+        return self.boundary is not None
 
     # --- derived static facts ------------------------------------------------------------
     @property
@@ -627,7 +697,7 @@ class Scene:
 
     @property
     def has_field(self) -> bool:
-        return self.space_charge or self.external.is_on
+        return self.space_charge or self.external.is_on or bool(self.electrodes)
 
     @property
     def needs_density(self) -> bool:
@@ -754,5 +824,5 @@ class Scene:
         order = ("name", "geometry", "domain", "species", "initial", "gas", "external",
                  "space_charge", "energy", "chemistry", "solver", "t_end", "observe_every",
                  "chunk_steps", "seed", "reference", "description", "stop", "plot_observables",
-                 "plot_references")
+                 "plot_references", "boundary")
         return {"type": type(self).__qualname__, **{k: conv(getattr(self, k)) for k in order}}

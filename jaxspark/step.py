@@ -55,7 +55,9 @@ class StepInfo(NamedTuple):
     field_overflow (bool): the tree field's interaction lists overflowed (its field is NaN; the
     driver grows Solver.tree_capacity and recomputes the chunk);
     capacity_overflow (bool): a refinement pass found too few free slots (the driver grows the
-    state, jaxspark.refine.grown_state, and recomputes the chunk).
+    state, jaxspark.refine.grown_state, and recomputes the chunk);
+    electrode_charge (n_electrodes,): charge absorbed by each electrode (Scene.electrodes
+    order; also in outflow_charge) [C].
     """
 
     dt: Float[Array, ""]
@@ -74,6 +76,7 @@ class StepInfo(NamedTuple):
     overflow: Bool[Array, ""]
     field_overflow: Any = False
     capacity_overflow: Any = False
+    electrode_charge: Any = None
 
 
 class Env(NamedTuple):
@@ -222,9 +225,12 @@ def _external_field(scene: Scene, params):
 
 
 def field_method(scene: Scene, n: int) -> str:
-    """The field method the step uses for n particles: "direct" or "tree" ("auto" resolved by
-    the measured crossover, jaxspark.field.tree.choose_method)."""
+    """The field method the step uses for n particles: "direct", "tree" ("auto" resolved by
+    the measured crossover, jaxspark.field.tree.choose_method) or "mesh" (a scene with a
+    boundary: jaxspark.bounded)."""
     m = scene.solver.field_method
+    if scene.uses_mesh:
+        return "mesh"
     if scene.geometry == "1d":
         return "direct"  # sheets: exact Gauss sum (jaxspark.field.slab), no tree
     if m == "auto":
@@ -248,8 +254,13 @@ def _self_field(scene: Scene, state: State, params):
     """(E (N, d) V/m, tree-overflow flag) of the particles' own field."""
     from .field import electric_field
 
+    method = field_method(scene, state.positions.shape[0])
+    if method == "mesh":
+        from .bounded import self_field
+
+        return self_field(scene, state), jnp.asarray(False)
     kw = self_field_arguments(scene, state)
-    if field_method(scene, state.positions.shape[0]) == "tree":
+    if method == "tree":
         from .field.tree import tree_electric_field
 
         E, info = tree_electric_field(**kw, theta=scene.solver.theta,
@@ -301,7 +312,7 @@ def environment(scene: Scene, state: State, params, nbrs, pairs=None) -> Env:
     # --- field -------------------------------------------------------------------------------
     E = jnp.zeros((n, d), dtype)
     field_overflow = jnp.asarray(False)
-    if scene.space_charge:
+    if scene.space_charge or scene.uses_mesh:
         # named so a checkpointed rollout can keep it (policy SAVE_FIELD) instead of
         # recomputing the O(n^2) sum when it rematerialises the step in the backward pass
         E_self, field_overflow = _self_field(scene, state, params)
@@ -504,7 +515,8 @@ def _zero_ledger(scene, dtype):
     z = jnp.zeros((), dtype)
     zs = jnp.zeros((scene.n_species,), dtype)
     return dict(work=z, joule=z, loss=z, pressure_work=z, count_energy=z, smoothing_energy=z,
-                outflow_energy=z, outflow_charge=zs, outflow_counts=zs, chemistry_counts=zs)
+                outflow_energy=z, outflow_charge=zs, outflow_counts=zs, chemistry_counts=zs,
+                electrode_charge=jnp.zeros((len(scene.electrodes),), dtype))
 
 
 def _add(a, b):
@@ -597,15 +609,22 @@ def _diffuse(scene, state, env, params, tau, pairs=None):
 
 
 def _boundaries(scene, old: State, new: State, tab, ledger):
-    """Axis reflection (axisym) and open boundaries: mask leavers, tally their outflow."""
+    """Axis reflection (axisym) and open boundaries: mask leavers, tally their outflow; with a
+    Scene.boundary the side rules of jaxspark.walls (electrodes absorb, Neumann reflects)."""
     pos, vel = new.positions, new.velocities
-    if scene.geometry == "axisym":
-        neg = pos[:, 0] < 0
-        pos = pos.at[:, 0].set(jnp.abs(pos[:, 0]))
-        vel = vel.at[:, 0].set(jnp.where(neg, -vel[:, 0], vel[:, 0]))
-    lo = jnp.asarray([p[0] for p in scene.domain], pos.dtype)
-    hi = jnp.asarray([p[1] for p in scene.domain], pos.dtype)
-    inside = jnp.all((pos >= lo) & (pos <= hi), axis=1)
+    absorbed = None
+    if scene.boundary is not None:
+        from .walls import wall_update
+
+        pos, vel, inside, absorbed = wall_update(scene, pos, vel)
+    else:
+        if scene.geometry == "axisym":
+            neg = pos[:, 0] < 0
+            pos = pos.at[:, 0].set(jnp.abs(pos[:, 0]))
+            vel = vel.at[:, 0].set(jnp.where(neg, -vel[:, 0], vel[:, 0]))
+        lo = jnp.asarray([p[0] for p in scene.domain], pos.dtype)
+        hi = jnp.asarray([p[1] for p in scene.domain], pos.dtype)
+        inside = jnp.all((pos >= lo) & (pos <= hi), axis=1)
     leaving = new.alive & ~inside
     new = new._replace(positions=pos, velocities=vel)
     cabs = jnp.abs(new.counts)
@@ -618,6 +637,11 @@ def _boundaries(scene, old: State, new: State, tab, ledger):
     out_counts = jnp.sum(jnp.where(onehot, new.counts[:, None], 0.0), axis=0)
     ledger["outflow_counts"] = ledger["outflow_counts"] + out_counts
     ledger["outflow_charge"] = ledger["outflow_charge"] + ELEMENTARY_CHARGE * z * out_counts
+    if absorbed is not None and absorbed.shape[1]:
+        q = ELEMENTARY_CHARGE * z[new.species] * new.counts
+        hit = absorbed & leaving[:, None]
+        ledger["electrode_charge"] = ledger["electrode_charge"] + jnp.sum(
+            jnp.where(hit, q[:, None], 0.0), axis=0)
     return new._replace(alive=new.alive & ~leaving), ledger
 
 
