@@ -29,7 +29,7 @@ __all__ = ["MESH_H_CELLS", "mesh_layout", "mesh_h_cap", "mesh_smoothing_length",
            "mesh_field", "mesh_density"]
 
 #: default cap on the mesh smoothing length, in units of the largest mesh spacing
-MESH_H_CELLS = 4.0
+MESH_H_CELLS = 2.0
 
 
 def mesh_layout(scene: Scene):

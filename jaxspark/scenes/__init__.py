@@ -32,7 +32,7 @@ __all__ = ["register", "get", "names", "defaults", "describe", "BUILTIN_MODULES"
 _REGISTRY: Dict[str, Callable[..., Any]] = {}
 #: modules imported on first use of the registry; each registers its scenes on import
 BUILTIN_MODULES = ("jaxspark.scenes.validation", "jaxspark.scenes.leader_tip",
-                   "jaxspark.scenes.planar_front")
+                   "jaxspark.scenes.planar_front", "jaxspark.scenes.streamer_benchmark")
 _loaded = False
 
 
