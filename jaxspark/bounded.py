@@ -7,7 +7,7 @@ applied field is part of the solution: no ExternalField is added.
 
 Mesh smoothing length: each particle is deposited and interpolated with
 h_mesh = clip(h, d_max, h_cap)  [m], d_max the largest mesh spacing (a kernel narrower than a
-cell aliases), h_cap = ``Solver.mesh_h_max`` (default MESH_H_CELLS x d_max). h_cap fixes the
+cell aliases), h_cap = ``Solver.mesh_h_max`` (default MESH_H_CELLS = 2 x d_max). h_cap fixes the
 static stencil; deposit and interpolation use the same h_mesh, so a particle still exerts no
 force on itself in free space. Particles with h > h_cap (coarse background) are smeared over a
 narrower kernel than their SPH kernel; their field is unchanged beyond both supports.

@@ -50,7 +50,7 @@ from ..scene import Gas, ParticleSpecies, Safety, Scene, Solver, Transport
 from ..state import make_state
 from . import register
 
-__all__ = ["StreamerSeed", "MaxField", "MaxElectronDensity", "band_lattice", "streamer_benchmark",
+__all__ = ["StreamerSeed", "MaxField", "max_field_on_mesh", "MaxElectronDensity", "band_lattice", "streamer_benchmark",
            "CASES", "LENGTH", "BACKGROUND", "T_END"]
 
 LENGTH = 1.25e-2  # m, R = L
@@ -137,7 +137,7 @@ class StreamerSeed:
                           h=np.concatenate([h, h, h]), key=key)
 
 
-def _max_on_mesh(scene, state):
+def max_field_on_mesh(scene, state):
     """(max |E| V/m, its z m): the mesh field's largest magnitude, z refined by a parabola
     through the node and its two z neighbours."""
     from ..bounded import mesh_field
@@ -166,7 +166,7 @@ class MaxField:
     unit: str = "V/m"
 
     def __call__(self, scene, state):
-        val, z = _max_on_mesh(scene, state)
+        val, z = max_field_on_mesh(scene, state)
         if self.quantity == "value":
             return val
         if self.quantity == "z":

@@ -1,0 +1,154 @@
+"""The streamer-benchmark scene (Bagheri et al. 2018): build, initial state, initial field
+against an independent reference, a short run's charge ledger with the electrode currents."""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+from scipy.special import erf
+
+import jaxspark
+from jaxspark import units
+from jaxspark.validate import ConfigError
+
+E_CHARGE = units.ELEMENTARY_CHARGE
+L = 1.25e-2
+SMALL = dict(spacing=5e-4, levels=2, mesh=32)  # ~550 particles: the cheapest sensible scene
+
+
+def _reference_axis_field(V=18.75e3, z0=1e-2, w=0.4e-3, n0=5e18, n_img=20):
+    """(max |E_z|, z) on the axis: the Gaussian ion seed's field (erf form of the enclosed
+    charge) with its images in the two planes (grounded and at V: the images of the charge
+    are those of two grounded planes) plus the electrodes' -V/L; the Neumann wall at r = L is
+    31 w away (its images change the axis field by < 1e-3)."""
+    z = np.linspace(5e-3, L, 300001)
+    q = E_CHARGE * n0 * math.pi**1.5 * w**3
+
+    def ez(zc, sign):
+        d = z - zc
+        a = np.abs(d) / w
+        enc = q * (erf(a) - 2.0 / math.sqrt(math.pi) * a * np.exp(-a * a))
+        return sign * enc / (4 * math.pi * units.EPS0 * np.maximum(d * d, 1e-30)) * np.sign(d)
+
+    Ez = -V / L + sum(ez(2 * m * L + z0, 1.0) + ez(2 * m * L - z0, -1.0)
+                      for m in range(-n_img, n_img + 1))
+    k = int(np.argmax(np.abs(Ez)))
+    return float(abs(Ez[k])), float(z[k])
+
+
+def test_scene_builds_with_the_benchmark_setup():
+    sc = jaxspark.scenes.get("streamer-benchmark", case=1)
+    assert "streamer-benchmark" in jaxspark.scenes.names()
+    assert sc.geometry == "axisym" and sc.domain == ((0.0, L), (0.0, L))
+    assert sc.electrodes == ("z_min", "z_max")
+    assert sc.boundary.side("z_max") == ("dirichlet", 18.75e3)
+    assert sc.boundary.side("r_max") == ("neumann", 0.0)
+    assert sc.t_end == pytest.approx(16e-9)
+    assert jaxspark.scenes.get("streamer-benchmark", case=2).t_end == pytest.approx(24e-9)
+    st = sc.initial_state()
+    n = st.positions.shape[0]
+    assert 1e3 <= n <= 1e4
+    sp = np.asarray(st.species)
+    c = np.asarray(st.counts)
+    vol = math.pi * L**2 * L
+    # background electrons: n_bg times the box volume (the cell quadrature is exact for it)
+    np.testing.assert_allclose(c[sp == 0].sum(), 1e13 * vol, rtol=1e-10)
+    # ions: background + the Gaussian seed's n0 pi^1.5 w^3 (all of it lies inside the box)
+    seed = 5e18 * math.pi**1.5 * (0.4e-3) ** 3
+    np.testing.assert_allclose(c[sp == 1].sum() - 1e13 * vol, seed, rtol=2e-3)
+    # nonuniform: finer near the axis
+    h = np.asarray(st.h)
+    r = np.asarray(st.positions[:, 0])
+    assert h[r < 1e-3].max() < h[r > 8e-3].min()
+
+
+def test_case_two_background():
+    st = jaxspark.scenes.get("streamer-benchmark", case=2, **SMALL).initial_state()
+    c, sp = np.asarray(st.counts), np.asarray(st.species)
+    np.testing.assert_allclose(c[sp == 0].sum(), 1e9 * math.pi * L**3, rtol=1e-10)
+
+
+def test_bad_input():
+    for case in (0, 4, True):
+        with pytest.raises(ConfigError, match="case"):
+            jaxspark.scenes.get("streamer-benchmark", case=case)
+    with pytest.raises(ConfigError, match="negative .*streamer"):
+        jaxspark.scenes.get("streamer-benchmark", voltage=-18.75e3)
+    with pytest.raises(ConfigError, match="photoionisation"):
+        jaxspark.scenes.get("streamer-benchmark", case=3)
+    with pytest.raises(ConfigError, match="mesh >= "):
+        jaxspark.scenes.get("streamer-benchmark", spacing=1e-4, mesh=32)
+    with pytest.raises(ConfigError, match="spacing"):
+        jaxspark.scenes.get("streamer-benchmark", spacing=-1.0)
+
+
+def test_initial_field_maximum_against_the_seed_field_plus_background():
+    """max |E| and its z at t = 0 against the erf-form axis field of the Gaussian seed with its
+    images plus 1.5 MV/m (8.28 MV/m at z = 9.61 mm); the particle and mesh representation
+    (spacing 0.1 mm, mesh 0.1 mm, w = 0.4 mm) smooths the seed: within 8 %, z within 0.1 mm,
+    and closer on a finer resolution."""
+    Eref, zref = _reference_axis_field()
+    got = []
+    for kw in (dict(spacing=2e-4, mesh=64), dict(spacing=1e-4, mesh=128, fine_radius=1e-3)):
+        sc = jaxspark.scenes.get("streamer-benchmark", **kw)
+        st = sc.initial_state()
+        from jaxspark.scenes.streamer_benchmark import max_field_on_mesh
+
+        val, zmax = jax.jit(lambda s, sc=sc: max_field_on_mesh(sc, s))(st)
+        got.append({"max_field": float(val), "max_field_z": float(zmax)})
+    fine = got[-1]
+    assert abs(fine["max_field"] - Eref) < 0.08 * Eref
+    assert abs(fine["max_field_z"] - zref) < 1e-4
+    assert abs(fine["max_field"] - Eref) < abs(got[0]["max_field"] - Eref)
+    assert fine["max_field_z"] < 1e-2  # below the seed, toward the grounded plane
+
+
+def test_short_run_conserves_charge_with_the_electrode_charge():
+    """Five steps of the compiled step: what the electrodes absorbed, the outflow and the
+    chemistry close the charge ledger (the run driver's electrode_current observable is the
+    same per-step electrode_charge summed per block: tests/test_electrodes.py)."""
+    from jaxspark.step import make_step
+
+    sc = jaxspark.scenes.get("streamer-benchmark", **SMALL)
+    st = sc.initial_state()
+    # electrons start 0.248 mm higher (the top row of the 0.5 mm band 2 um below the anode):
+    # drifting up at ~1e5 m/s, that row reaches the anode within the first steps
+    up = np.where(np.asarray(st.species) == 0, 2.48e-4, 0.0)
+    st0 = st = st._replace(positions=st.positions.at[:, 1].add(up))
+    stepper = make_step(sc)
+    params = sc.default_params()
+    nbrs = stepper.neighbors(st)
+    q_el = np.zeros(2)
+    out = made = 0.0
+    z = np.asarray(sc.charge_numbers, float)
+    for _ in range(5):
+        st, nbrs, info = stepper.step(st, params, nbrs)
+        assert not bool(info.overflow)
+        q_el += np.asarray(info.electrode_charge)
+        out += float(np.sum(info.outflow_charge))
+        made += E_CHARGE * float(np.sum(z * np.asarray(info.chemistry_counts)))
+    assert q_el[1] < 0.0 and q_el[0] == 0.0  # electrons absorbed by the anode only
+    np.testing.assert_allclose(out, q_el.sum(), rtol=1e-12)  # the r = R wall reflects
+    charge = lambda s: E_CHARGE * float(np.sum(np.where(np.asarray(s.alive), z[np.asarray(s.species)]  # noqa: E731
+                                                            * np.asarray(s.counts), 0.0)))
+    scale = E_CHARGE * float(np.sum(np.asarray(st0.counts)))
+    assert abs(charge(st) - charge(st0) - made + q_el.sum()) <= 1e-9 * scale
+    obs = jax.jit(lambda s: {ob.name: ob(sc, s) for ob in sc.observers})(st)
+    for name, v in obs.items():
+        assert np.isfinite(float(v)), name
+    assert 8e-3 < float(obs["max_field_z"]) < 1e-2  # still below the seed after 5 steps
+
+
+@pytest.mark.slow
+def test_longer_run_stays_finite():
+    """0.5 ns of case 1 at the small resolution: finite diagnostics, a closed ledger, a
+    maximum field above the background."""
+    sc = jaxspark.scenes.get("streamer-benchmark", **SMALL)
+    res = jaxspark.simulate(sc, t_end=0.5e-9)
+    obs = res.observables
+    assert res.stop_reason == "t_end"
+    for name in ("max_field", "max_field_z", "max_electron_density", "electrode_current"):
+        assert np.all(np.isfinite(np.asarray(obs[name]))), name
+    assert np.all(np.asarray(obs["max_field"]) > 1.5e6)
+    assert np.max(np.diff(np.concatenate([[0.0], np.asarray(obs["time"])]))) <= 1e-10 * (1 + 1e-9)
