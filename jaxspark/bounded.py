@@ -21,9 +21,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .kernels import get_kernel
-from .scene import Scene
-from .state import State
 from .units import ELEMENTARY_CHARGE, EPS0
+
+# Scene / State in the annotations are names only: this module reads a scene's fields (it sits
+# below jaxspark.scene in the layers and does not import it)
 
 __all__ = ["MESH_H_CELLS", "mesh_layout", "mesh_h_cap", "mesh_smoothing_length", "self_field",
            "mesh_field", "mesh_density"]

@@ -405,6 +405,9 @@ class Scene:
     the particle-mesh field with its electrodes (``Solver.mesh``), and particles reaching a
     Dirichlet side are absorbed by that electrode, Neumann sides reflect, open sides let
     particles out (jaxspark.walls).
+    photoionisation: None or a ``jaxspark.photo.Photoionisation`` (needs a boundary and a
+    mechanism with its ionisation reaction): electron-ion pairs from the photoionisation source
+    after each chemistry stage.
     species: tuple of :class:`ParticleSpecies` (State.species indexes it).
     observe_every K: observables every K steps; chunk_steps: steps per compiled chunk (a
     multiple of K); description: one paragraph for users (not compiled).
@@ -433,6 +436,7 @@ class Scene:
     description: str = ""
     observers: tuple = ()
     boundary: Optional[Any] = None
+    photoionisation: Optional[Any] = None
     setup: Setup = field(default_factory=Setup)
 
     def __init__(self, name: str, geometry: str, domain: tuple, species: tuple,
@@ -444,7 +448,8 @@ class Scene:
                  reference: Optional[Callable] = None, description: str = "", *,
                  setup: Optional[Setup] = None, stop: Optional[tuple] = None,
                  observers: tuple = (), plot_observables: Optional[tuple] = None,
-                 plot_references: Optional[tuple] = None, boundary: Optional[Any] = None):
+                 plot_references: Optional[tuple] = None, boundary: Optional[Any] = None,
+                 photoionisation: Optional[Any] = None):
         if setup is None:
             setup = Setup()
         elif not isinstance(setup, Setup):
@@ -462,7 +467,8 @@ class Scene:
                      ("chemistry", chemistry), ("solver", Solver() if solver is None else solver),
                      ("observe_every", observe_every), ("chunk_steps", chunk_steps),
                      ("description", description), ("observers", observers),
-                     ("boundary", boundary), ("setup", setup)):
+                     ("boundary", boundary), ("photoionisation", photoionisation),
+                     ("setup", setup)):
             object.__setattr__(self, k, v)
         self.__post_init__()
 
@@ -582,6 +588,13 @@ class Scene:
                            "with str attributes name and unit")
         object.__setattr__(self, "observers", obs)
         self._check_boundary(dom)
+        if self.photoionisation is not None:
+            from .photo import Photoionisation
+
+            if not isinstance(self.photoionisation, Photoionisation):
+                raise _err("Scene.photoionisation", self.photoionisation,
+                           "None or a jaxspark.photo.Photoionisation")
+            self.photoionisation.check(self)
         if not callable(self.initial):
             raise _err("Scene.initial", self.initial, "a callable (scene, key) -> State")
         try:
@@ -824,5 +837,5 @@ class Scene:
         order = ("name", "geometry", "domain", "species", "initial", "gas", "external",
                  "space_charge", "energy", "chemistry", "solver", "t_end", "observe_every",
                  "chunk_steps", "seed", "reference", "description", "stop", "plot_observables",
-                 "plot_references", "boundary")
+                 "plot_references", "boundary", "photoionisation")
         return {"type": type(self).__qualname__, **{k: conv(getattr(self, k)) for k in order}}

@@ -747,6 +747,21 @@ def chemistry_stage(scene: Scene, state: State, env: Env, params, dt):
     return state._replace(counts=counts), ledger
 
 
+def _photoionisation_stage(scene, state, env, params, dt, ledger):
+    """Electron-ion pairs of jaxspark.photo over dt, booked as chemistry (counts, energy)."""
+    from .photo import photoionisation_changes
+
+    dc = photoionisation_changes(scene, state, env, params, dt)
+    tab = _tables(scene, state, params)
+    ledger = dict(ledger)
+    ledger["count_energy"] = ledger["count_energy"] + jnp.sum(
+        jnp.where(state.alive, jnp.abs(dc) * _specific_energy(tab, state), 0.0))
+    onehot = (state.species[:, None] == jnp.arange(scene.n_species)[None, :])
+    ledger["chemistry_counts"] = ledger["chemistry_counts"] + jnp.sum(
+        jnp.where(onehot, dc[:, None], 0.0), axis=0)
+    return state._replace(counts=state.counts + dc), ledger
+
+
 def _reaction_hosts(mech) -> tuple:
     """Host species index of every reaction: its first tracked reactant (else first product)."""
     nu = np.asarray(mech.stoichiometry)
@@ -988,6 +1003,8 @@ def make_step_fn(scene: Scene):
             nbrs = _maybe_update(scene, nbrs, s1.positions, s1.alive)
             env1 = environment(scene, s1, params, nbrs)
             s2, l2 = chemistry_stage(scene, s1, env1, params, dt)
+            if scene.photoionisation is not None:
+                s2, l2 = _photoionisation_stage(scene, s2, env1, params, dt, l2)
             # chemistry changes counts only: s2 has s1's positions, h, alive and list
             env2 = environment(scene, s2, params, nbrs, pairs=env1.pairs)
             new, l3, nbrs, fo3 = _stage(scene, s2, env2, params, 0.5 * dt, nbrs)

@@ -75,8 +75,6 @@ def test_bad_input():
             jaxspark.scenes.get("streamer-benchmark", case=case)
     with pytest.raises(ConfigError, match="negative .*streamer"):
         jaxspark.scenes.get("streamer-benchmark", voltage=-18.75e3)
-    with pytest.raises(ConfigError, match="photoionisation"):
-        jaxspark.scenes.get("streamer-benchmark", case=3)
     with pytest.raises(ConfigError, match="mesh >= "):
         jaxspark.scenes.get("streamer-benchmark", spacing=1e-4, mesh=32)
     with pytest.raises(ConfigError, match="spacing"):
@@ -152,3 +150,47 @@ def test_longer_run_stays_finite():
         assert np.all(np.isfinite(np.asarray(obs[name]))), name
     assert np.all(np.asarray(obs["max_field"]) > 1.5e6)
     assert np.max(np.diff(np.concatenate([[0.0], np.asarray(obs["time"])]))) <= 1e-10 * (1 + 1e-9)
+
+
+def test_case_three_photoionisation_pairs():
+    """One photoionisation stage at the seed (ionisation in its field): electrons and ions get
+    the same number of new entities, and that number matches the plane-integrated Helmholtz
+    solution between the two absorbing planes (the Neumann wall loses nothing):
+    int S dV = scale sum_j A_j sum_k I_k g_j(z_k), g(z) = (1 - (sinh(l (L - z)) + sinh(l z))
+    / sinh(l L)) / l^2 (1-D Dirichlet Green's function integrated over z)."""
+    from jaxspark.field.photoionisation import coefficients_si
+    from jaxspark.photo import photoionisation_changes
+    from jaxspark.step import make_step
+    from jaxspark.transport import scene_mechanism
+
+    sc = jaxspark.scenes.get("streamer-benchmark", case=3, **SMALL)
+    assert sc.photoionisation is not None and sc.t_end == pytest.approx(15e-9)
+    st = sc.initial_state()
+    # electrons as dense as the seed ions: a strong ionisation source around the seed
+    sp = np.asarray(st.species)
+    ions = np.asarray(st.counts)[sp == 1]
+    st = st._replace(counts=st.counts.at[np.flatnonzero(sp == 0)].set(ions))
+    p = sc.default_params()
+    stepper = make_step(sc)
+    env = stepper.environment(st, p, stepper.neighbors(st))
+    dt = 1e-11
+    dc = np.asarray(jax.jit(lambda s, e: photoionisation_changes(sc, s, e, p, dt))(st, env))
+    made_e, made_i = dc[sp == 0].sum(), dc[sp == 1].sum()
+    assert made_e > 0 and np.all(dc >= 0) and np.all(dc[sp == 2] == 0)
+    np.testing.assert_allclose(made_i, made_e, rtol=1e-12)
+    # reference: ionisations per second at the electron particles, the 1-D plane integral
+    mech = scene_mechanism(sc)
+    n = st.positions.shape[0]
+    R_ion = np.asarray(mech.reaction_rates(env.densities, env.E_abs, np.full(n, sc.gas.number_density),
+                                           st.gas_temperature, None, None))[:, 0]
+    I = np.where(sp == 0, R_ion * np.asarray(env.volume), 0.0)
+    z = np.asarray(st.positions[:, 1])
+    ph = sc.photoionisation
+    A, lam = coefficients_si(ph.pressure, ph.o2_fraction)
+    scale = ph.efficiency * ph.quench_pressure / (ph.pressure + ph.quench_pressure)
+    ref = 0.0
+    for a, l in zip(A, lam):
+        g = (1.0 - (np.sinh(l * (L - z)) + np.sinh(l * z)) / np.sinh(l * L)) / l**2
+        ref += a * np.sum(I * g)
+    ref *= scale * dt
+    assert abs(made_e - ref) < 0.1 * ref

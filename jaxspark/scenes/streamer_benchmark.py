@@ -31,10 +31,10 @@ between mesh nodes), ``streamer_length`` L = 1.25 cm - z(max|E|) [m], ``max_elec
 electrode z_min, z_max; the absorbed charge per second, not the induced current) and
 ``electrode_charge`` (C).
 
-Case 3 (photoionisation, the three-term Helmholtz fit of jaxspark.field.photoionisation with
-p_O2 = 150 Torr at 750 Torr, quenching 40 mbar, xi nu_u / nu_i = 0.075) is described here
-but not yet a source term of the step: asking for it is an error. Adaptive particles
-(jaxspark.refine) are not used yet (``refinement`` is the hook: only "none").
+Case 3 adds photoionisation (jaxspark.photo: the three-term Helmholtz fit of
+jaxspark.field.photoionisation, p_O2 = 150 Torr at 750 Torr, quenching 40 mbar, xi nu_u / nu_i
+= 0.075; electron-ion pairs after each chemistry stage). Adaptive particles (jaxspark.refine)
+are not used yet (``refinement`` is the hook: only "none").
 """
 
 from __future__ import annotations
@@ -206,6 +206,7 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
     from ..chemistry import get_mechanism
     from ..chemistry.air import N1_ANALYTIC
     from ..field import Boundary
+    from ..photo import Photoionisation
 
     if isinstance(case, bool) or case not in CASES:
         _fail(f"case: got {case!r}; expected 1, 2 or 3 (1: n_bg = 1e13 m^-3; 2: 1e9 m^-3; "
@@ -217,9 +218,6 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
               "anode, the field pointing -z toward the grounded plane). A voltage <= 0 makes the "
               "upper plane the cathode: electrons drift from the seed toward z = 0, a negative "
               "(anode-directed) streamer or none, not this positive-streamer benchmark")
-    if case == 3:
-        _fail("case: 3 needs photoionisation as a source term of the step, which is not wired "
-              "in yet (the source itself: jaxspark.field.photoionisation_source); run case 1 or 2")
     s = float(spacing)
     fr = float(fine_radius)
     if not (math.isfinite(s) and 0 < s <= LENGTH / 8):
@@ -260,6 +258,7 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
         name="streamer-benchmark", geometry="axisym", domain=bnd.box,
         species=(electron, pos_ion, neg_ion), initial=init, boundary=bnd, space_charge=True,
         chemistry=mech, gas=Gas(number_density=N1_ANALYTIC), solver=solver, t_end=T,
+        photoionisation=Photoionisation() if case == 3 else None,
         observe_every=5, chunk_steps=20, seed=seed, observers=observers,
         plot_observables=(("max_field", "max |E|"), ("max_field_z", "z of max |E|"),
                           ("max_electron_density", "max n_e"),
