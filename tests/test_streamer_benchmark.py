@@ -152,6 +152,7 @@ def test_longer_run_stays_finite():
     assert np.max(np.diff(np.concatenate([[0.0], np.asarray(obs["time"])]))) <= 1e-10 * (1 + 1e-9)
 
 
+@pytest.mark.slow  # ~40-60 s on the shared 2 cores (compiling the case-3 environment)
 def test_case_three_photoionisation_pairs():
     """One photoionisation stage at the seed (ionisation in its field): electrons and ions get
     the same number of new entities, and that number matches the plane-integrated Helmholtz
