@@ -114,7 +114,7 @@ def test_walls_reflect_at_neumann_and_axis_absorb_at_electrodes():
                                   [[0, 0], [0, 0], [0, 1], [1, 0], [0, 1], [0, 0]])
 
 
-def test_open_side_lets_particles_out_without_an_electrode():
+def test_open_side_is_refused_by_the_mesh_field():
     b = Boundary("axisym", ((0.0, R), (0.0, L)), {"r_max": "open", "z_min": 0.0, "z_max": 0.0})
     with pytest.raises(ValueError, match="r_max"):  # the mesh solver needs Neumann/Dirichlet at r_max
         _scene(b)
