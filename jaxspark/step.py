@@ -58,7 +58,9 @@ class StepInfo(NamedTuple):
     state, jaxspark.refine.grown_state, and recomputes the chunk); spawned (S,): particles
     spawned by reaction products ("kernel_local" coupling, jaxspark.products); spawn_overflow
     (bool): spawned products found no free slot (the driver grows the State and recomputes);
-    spawn_need (P,) bool: which (species, host) pairs of jaxspark.products.spawn_pairs spawned.
+    spawn_need (P,) bool: which (species, host) pairs of jaxspark.products.spawn_pairs spawned;
+    electrode_charge (n_electrodes,): charge absorbed by each electrode (Scene.electrodes
+    order; also in outflow_charge) [C].
     """
 
     dt: Float[Array, ""]
@@ -80,6 +82,7 @@ class StepInfo(NamedTuple):
     spawned: Any = None
     spawn_overflow: Any = False
     spawn_need: Any = None
+    electrode_charge: Any = None
 
 
 class Env(NamedTuple):
@@ -228,9 +231,12 @@ def _external_field(scene: Scene, params):
 
 
 def field_method(scene: Scene, n: int) -> str:
-    """The field method the step uses for n particles: "direct" or "tree" ("auto" resolved by
-    the measured crossover, jaxspark.field.tree.choose_method)."""
+    """The field method the step uses for n particles: "direct", "tree" ("auto" resolved by
+    the measured crossover, jaxspark.field.tree.choose_method) or "mesh" (a scene with a
+    boundary: jaxspark.bounded)."""
     m = scene.solver.field_method
+    if scene.uses_mesh:
+        return "mesh"
     if scene.geometry == "1d":
         return "direct"  # sheets: exact Gauss sum (jaxspark.field.slab), no tree
     if m == "auto":
@@ -254,8 +260,13 @@ def _self_field(scene: Scene, state: State, params):
     """(E (N, d) V/m, tree-overflow flag) of the particles' own field."""
     from .field import electric_field
 
+    method = field_method(scene, state.positions.shape[0])
+    if method == "mesh":
+        from .bounded import self_field
+
+        return self_field(scene, state), jnp.asarray(False)
     kw = self_field_arguments(scene, state)
-    if field_method(scene, state.positions.shape[0]) == "tree":
+    if method == "tree":
         from .field.tree import tree_electric_field
 
         E, info = tree_electric_field(**kw, theta=scene.solver.theta,
@@ -307,7 +318,7 @@ def environment(scene: Scene, state: State, params, nbrs, pairs=None) -> Env:
     # --- field -------------------------------------------------------------------------------
     E = jnp.zeros((n, d), dtype)
     field_overflow = jnp.asarray(False)
-    if scene.space_charge:
+    if scene.space_charge or scene.uses_mesh:
         # named so a checkpointed rollout can keep it (policy SAVE_FIELD) instead of
         # recomputing the O(n^2) sum when it rematerialises the step in the backward pass
         E_self, field_overflow = _self_field(scene, state, params)
@@ -522,7 +533,8 @@ def _zero_ledger(scene, dtype):
     zs = jnp.zeros((scene.n_species,), dtype)
     return dict(work=z, joule=z, loss=z, pressure_work=z, count_energy=z, smoothing_energy=z,
                 outflow_energy=z, outflow_charge=zs, outflow_counts=zs, chemistry_counts=zs,
-                spawned=zs)
+                spawned=zs,
+                electrode_charge=jnp.zeros((len(scene.electrodes),), dtype))
 
 
 def _add(a, b):
@@ -615,15 +627,22 @@ def _diffuse(scene, state, env, params, tau, pairs=None):
 
 
 def _boundaries(scene, old: State, new: State, tab, ledger):
-    """Axis reflection (axisym) and open boundaries: mask leavers, tally their outflow."""
+    """Axis reflection (axisym) and open boundaries: mask leavers, tally their outflow; with a
+    Scene.boundary the side rules of jaxspark.walls (electrodes absorb, Neumann reflects)."""
     pos, vel = new.positions, new.velocities
-    if scene.geometry == "axisym":
-        neg = pos[:, 0] < 0
-        pos = pos.at[:, 0].set(jnp.abs(pos[:, 0]))
-        vel = vel.at[:, 0].set(jnp.where(neg, -vel[:, 0], vel[:, 0]))
-    lo = jnp.asarray([p[0] for p in scene.domain], pos.dtype)
-    hi = jnp.asarray([p[1] for p in scene.domain], pos.dtype)
-    inside = jnp.all((pos >= lo) & (pos <= hi), axis=1)
+    absorbed = None
+    if scene.boundary is not None:
+        from .walls import wall_update
+
+        pos, vel, inside, absorbed = wall_update(scene, pos, vel)
+    else:
+        if scene.geometry == "axisym":
+            neg = pos[:, 0] < 0
+            pos = pos.at[:, 0].set(jnp.abs(pos[:, 0]))
+            vel = vel.at[:, 0].set(jnp.where(neg, -vel[:, 0], vel[:, 0]))
+        lo = jnp.asarray([p[0] for p in scene.domain], pos.dtype)
+        hi = jnp.asarray([p[1] for p in scene.domain], pos.dtype)
+        inside = jnp.all((pos >= lo) & (pos <= hi), axis=1)
     leaving = new.alive & ~inside
     new = new._replace(positions=pos, velocities=vel)
     cabs = jnp.abs(new.counts)
@@ -636,6 +655,11 @@ def _boundaries(scene, old: State, new: State, tab, ledger):
     out_counts = jnp.sum(jnp.where(onehot, new.counts[:, None], 0.0), axis=0)
     ledger["outflow_counts"] = ledger["outflow_counts"] + out_counts
     ledger["outflow_charge"] = ledger["outflow_charge"] + ELEMENTARY_CHARGE * z * out_counts
+    if absorbed is not None and absorbed.shape[1]:
+        q = ELEMENTARY_CHARGE * z[new.species] * new.counts
+        hit = absorbed & leaving[:, None]
+        ledger["electrode_charge"] = ledger["electrode_charge"] + jnp.sum(
+            jnp.where(hit, q[:, None], 0.0), axis=0)
     return new._replace(alive=new.alive & ~leaving), ledger
 
 
@@ -772,6 +796,21 @@ def _local_products_stage(scene, mech, state, env, params, amounts):
     ledger["spawn_overflow"] = info.overflow
     ledger["spawn_need"] = info.need
     return new, ledger
+
+
+def _photoionisation_stage(scene, state, env, params, dt, ledger):
+    """Electron-ion pairs of jaxspark.photo over dt, booked as chemistry (counts, energy)."""
+    from .photo import photoionisation_changes
+
+    dc = photoionisation_changes(scene, state, env, params, dt)
+    tab = _tables(scene, state, params)
+    ledger = dict(ledger)
+    ledger["count_energy"] = ledger["count_energy"] + jnp.sum(
+        jnp.where(state.alive, jnp.abs(dc) * _specific_energy(tab, state), 0.0))
+    onehot = (state.species[:, None] == jnp.arange(scene.n_species)[None, :])
+    ledger["chemistry_counts"] = ledger["chemistry_counts"] + jnp.sum(
+        jnp.where(onehot, dc[:, None], 0.0), axis=0)
+    return state._replace(counts=state.counts + dc), ledger
 
 
 def _reaction_hosts(mech) -> tuple:
@@ -976,6 +1015,8 @@ def make_step_fn(scene: Scene):
             env1 = environment(scene, s1, params, nbrs)
             s2, l2 = chemistry_stage(scene, s1, env1, params, dt)
             spawn_flags = {k: l2.pop(k) for k in ("spawn_overflow", "spawn_need") if k in l2}
+            if scene.photoionisation is not None:
+                s2, l2 = _photoionisation_stage(scene, s2, env1, params, dt, l2)
             if spawn_flags:  # spawned particles: a new list and pair geometry
                 nbrs = _maybe_update(scene, nbrs, s2.positions, s2.alive)
                 env2 = environment(scene, s2, params, nbrs)
