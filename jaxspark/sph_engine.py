@@ -26,6 +26,7 @@ from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .geometry import smoothing_dim
+from . import sph_axis
 from .kernels import Kernel, get_kernel
 
 __all__ = [
@@ -134,7 +135,7 @@ def ring_kernel(r_a: Float[ArrayLike, "..."], r_b: Float[ArrayLike, "..."], dz: 
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["k", "j", "valid", "seg", "alive", "positions", "h", "dx", "r", "w", "w_gather", "w_self",
-                 "grad_w", "f", "m2", "mm"],
+                 "grad_w", "f", "m2", "mm", "w_self_gather"],
     meta_fields=["geometry", "kernel", "n_phi"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -168,6 +169,7 @@ class PairGeometry:
     f: Optional[Float[Array, " C"]]
     m2: Optional[Float[Array, " C"]]
     mm: Optional[Float[Array, "C d d"]]
+    w_self_gather: Optional[Float[Array, " N"]]  # the density's own term (axisym: see sph_axis)
     geometry: str
     kernel: Kernel
     n_phi: int
@@ -213,12 +215,12 @@ def pair_geometry(positions: Float[Array, "N d"], h: Float[Array, " N"], idx: In
     r = _safe_sqrt(r2)
     hk = h[k]
     hp = 0.5 * (hk + h[j])
-    w = w_gather = w_self = grad_w = f = m2 = mm = None
+    w = w_gather = w_self = grad_w = f = m2 = mm = w_self_gather = None
     if geometry == "axisym":
         a, b = positions[k, 0], positions[j, 0]
         dz = positions[k, 1] - positions[j, 1]
         if gather:
-            w_gather = ring_kernel(a, b, dz, hk, K, n_phi)
+            w_gather = sph_axis.reflected_density_kernel(K, a, b, dz, hk)
         if derivatives:
             w, f0, f1, f2, f3 = ring_kernel(a, b, dz, hp, K, n_phi, derivatives=True)
             gr = a * f0 - b * f1  # <F (r_a - r_b cos phi)> = d Wbar / d r_a
@@ -236,6 +238,7 @@ def pair_geometry(positions: Float[Array, "N d"], h: Float[Array, " N"], idx: In
         if gather or symmetric or derivatives:
             rr = positions[:, 0]
             w_self = ring_kernel(rr, rr, jnp.zeros_like(rr), h, K, n_phi)
+            w_self_gather = sph_axis.reflected_density_kernel(K, rr, rr, jnp.zeros_like(rr), h, self_term=True)
     else:
         sig = K._sigma(d)
         if gather:
@@ -250,9 +253,10 @@ def pair_geometry(positions: Float[Array, "N d"], h: Float[Array, " N"], idx: In
                 mm = -grad_w[:, :, None] * dx[:, None, :]
         if gather or symmetric or derivatives:
             w_self = sig / h**d * K.f(jnp.zeros_like(h), d)
+            w_self_gather = w_self
     return PairGeometry(k=k, j=j, valid=valid, seg=seg, alive=alive, positions=positions, h=h, dx=dx, r=r, w=w,
                         w_gather=w_gather, w_self=w_self, grad_w=grad_w, f=f, m2=m2, mm=mm,
-                        geometry=geometry, kernel=K, n_phi=int(n_phi))
+                        w_self_gather=w_self_gather, geometry=geometry, kernel=K, n_phi=int(n_phi))
 
 
 def same_group(pg: PairGeometry, groups: Int[Array, " N"]) -> Bool[Array, " C"]:
@@ -279,7 +283,7 @@ def density_from(pg: PairGeometry, pair_mask: Optional[Bool[Array, " C"]] = None
     """N_k = sum_j W(r_kj, h_k) over alive j (and pair_mask), self term at alive k  [m^-D]."""
     w = _need(pg, "w_gather")
     contrib = jnp.where(_use(pg, pair_mask), w, 0.0)
-    return pg.segsum(contrib) + jnp.where(pg.alive, pg.w_self, 0.0)
+    return pg.segsum(contrib) + jnp.where(pg.alive, pg.w_self_gather, 0.0)
 
 
 def interpolate_from(pg: PairGeometry, values: Float[Array, "N F"], volumes: Float[Array, " N"],
@@ -334,6 +338,13 @@ def gradient_from(pg: PairGeometry, values: Float[Array, "N F"], volumes: Float[
     """grad A_k = M_k^-1 sum_j V_j (A_j - A_k) grad_k W_kj (M = I where det M < 1e-3 or
     correct=False); needs derivatives=2 (1 if not correct)."""
     vj = jnp.where(_use(pg, pair_mask), volumes[pg.j], 0.0)
+    if correct and pg.geometry == "axisym":
+        # the first-order part of the least-squares quadratic fit over the source rings: exact
+        # for a + b z + c z^2 + e r^2 + f r z up to the axis (the matrix-corrected form is only
+        # first-order consistent there: 15 % off for grad r^2 at r = 0.4 h)
+        u, ok = _lsq_fit(pg, values, vj)
+        g = jnp.stack([u[:, 0], u[:, 1]], axis=-1) / pg.h[:, None, None]  # (N, K, 2)
+        return jnp.where(ok[:, None, None], g, _corrected_gradient(pg, values, vj, correct))
     return _corrected_gradient(pg, values, vj, correct)
 
 
@@ -392,6 +403,23 @@ def _features(pg: PairGeometry):
 def _lsq_laplacian(pg: PairGeometry, values, vj):
     """tr H_k of the weighted least-squares fit A_j - A_k ~ g.y + 1/2 y^T H y (weights
     -V_j F_kj >= 0, ring-averaged in axisym); Brookshaw where the fit is ill-posed."""
+    u, ok = _lsq_fit(pg, values, vj)
+    _, _, tr = _features_trace(pg)
+    hk2 = pg.h**2
+    lap = jnp.einsum("m,nmk->nk", jnp.asarray(tr, u.dtype), u) / hk2[:, None]
+    return jnp.where(ok[:, None], lap, _brookshaw(pg, values, vj))
+
+
+def _features_trace(pg: PairGeometry):
+    if pg.geometry == "axisym":
+        return None, None, np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.0])
+    d = pg.d
+    return None, None, np.array([0.0] * d + [1.0] * d + [0.0] * (d * (d - 1) // 2))
+
+
+def _lsq_fit(pg: PairGeometry, values, vj):
+    """(u, ok): the coefficients (N, M, K) of the weighted least-squares fit (features of
+    :func:`_features`, lengths in units of h_k) and where it is well posed (N,)."""
     fw, pp, tr = _features(pg)
     A = -pg.segsum(vj[:, None, None] * pp)  # (N, M, M), positive semi-definite
     diff = values[pg.j] - values[pg.k]  # (C, K)
@@ -405,9 +433,7 @@ def _lsq_laplacian(pg: PairGeometry, values, vj):
     eye = jnp.eye(A.shape[-1], dtype=A.dtype)
     u = jnp.linalg.solve(jnp.where(ok[:, None, None], An, eye), s[:, :, None] * rhs)
     u = s[:, :, None] * u  # (N, M, K): (g h, H h^2)
-    hk2 = pg.h**2
-    lap = jnp.einsum("m,nmk->nk", jnp.asarray(tr, u.dtype), u) / hk2[:, None]
-    return jnp.where(ok[:, None], lap, _brookshaw(pg, values, vj))
+    return u, ok
 
 
 def diffusion_from(pg: PairGeometry, counts: Float[Array, " N"], D: Float[Array, " N"],

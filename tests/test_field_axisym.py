@@ -97,7 +97,8 @@ FORMS = [("coulomb", None, 0.0), ("plummer", None, 0.03), ("kernel", "cubic", 0.
 @pytest.mark.parametrize("form,kernel,length", FORMS)
 def test_ring_field_is_minus_grad_potential(form, kernel, length):
     """E = -grad phi through jax.grad at points near and far from the ring, on the axis and on
-    the ring itself (softened), relative 1e-10; gradients finite everywhere."""
+    the ring itself (softened), relative 1e-10 (kernel rings 1e-8: the field and the potential
+    are separate quadratures of the azimuthal integral, each to ~1e-9); gradients finite."""
     a, z0 = 0.1, 0.0
     pts = [(0.0, 0.05), (0.05, 0.02), (0.11, 0.01), (0.3, -0.2), (1e-4, 0.5), (0.13, 0.0)]
     if form != "coulomb":
@@ -108,7 +109,8 @@ def test_ring_field_is_minus_grad_potential(form, kernel, length):
     er, ez = jax.jit(lambda p: axisym.ring_field(p[:, 0], p[:, 1], a, z0, form=form, kernel=kernel, length=length))(pts)
     e = np.stack([np.asarray(er), np.asarray(ez)], 1)
     assert np.all(np.isfinite(np.asarray(g)))
-    np.testing.assert_allclose(e, -np.asarray(g), rtol=1e-10, atol=1e-10 * np.abs(e).max())
+    tol = 1e-8 if form == "kernel" else 1e-10
+    np.testing.assert_allclose(e, -np.asarray(g), rtol=tol, atol=tol * np.abs(e).max())
     onaxis = np.asarray(pts[:, 0]) == 0
     assert np.all(e[onaxis, 0] == 0.0) or np.all(np.abs(e[onaxis, 0]) < 1e-12 * np.abs(e).max())
 
@@ -129,43 +131,19 @@ def test_plummer_ring_is_the_ring_of_plummer_points():
 
 
 @pytest.mark.parametrize("kernel", ["cubic", "wendland_c2"])
-def test_kernel_ring_regularisation(kernel):
-    """The kernel-softened ring (see jaxspark.field.axisym):
-    - exactly the bare ring wherever d >= 2h (bitwise equal here);
-    - next to a large ring (a = 1000 h) E_z equals the 2-D kernel-smeared line lam M2(q)/(2 pi eps0 d)
-      to 1e-4 relative (observed 1e-6..7e-6: the O(h/a) curvature corrections);
-    - within 6 % of the ring of 3-D-kernel-softened points (200000-point quadrature) for a >= 2h
-      (observed <= 5.1 %; it is the ring with a 2-D-kernel cross-section, not that object);
-    - the self ring (d = 0) is finite with E_r > 0 (hoop repulsion), E_z = 0."""
+def test_kernel_ring_beyond_support_is_the_bare_ring(kernel):
+    """The ring of kernel-softened points (jaxspark.field.ring_points) equals the bare ring
+    wherever the whole ring lies beyond the support (1e-13: Carlson's R_F/R_D there against
+    the AGM of the bare formula); the self ring (d = 0) is finite with E_r > 0 (hoop
+    repulsion), E_z = 0."""
     h = 0.01
     for a in (1.0, 0.1, 0.02):
         far = np.array([[a + 2 * h, 0.0], [a, 2.5 * h], [0.0, 0.0], [a + 0.3, 0.1]])
         far = far[np.hypot(far[:, 0] - a, far[:, 1]) >= 2 * h]
         for fn in (axisym.ring_field, axisym.ring_potential):
-            soft = fn(far[:, 0], far[:, 1], a, 0.0, form="kernel", kernel=kernel, length=h)
-            bare = fn(far[:, 0], far[:, 1], a, 0.0)
-            np.testing.assert_array_equal(np.asarray(soft), np.asarray(bare))
-    # large ring: the smeared line
-    sc = softened_charge(kernel, 2)
-    a, hh = 1.0, 1e-3
-    d = np.array([0.3, 0.9, 1.4, 1.99]) * hh
-    _, ez = axisym.ring_field(a, d, a, 0.0, form="kernel", kernel=kernel, length=hh)
-    lam = 1.0 / (2 * math.pi * a)
-    line = 2 * lam * np.asarray(sc.enclosed((d / hh) ** 2)) / d  # units of 1/(4 pi eps0)
-    np.testing.assert_allclose(np.asarray(ez), line, rtol=1e-4)
-    # vs the ring of 3-D kernel-softened points
-    sc3 = softened_charge(kernel, 3)
-    n = 200000
-    ang = (np.arange(n) + 0.5) / n * 2 * math.pi
-    for a in (1.0, 0.1, 0.02):
-        for r, z in [(a, 0.0), (a + 0.5 * h, 0.3 * h), (a + 1.5 * h, 0.0)]:
-            dx, dy = r - a * np.cos(ang), -a * np.sin(ang)
-            q2 = (dx * dx + dy * dy + z * z) / h**2
-            g = np.asarray(sc3.field_factor(q2)) / h**3
-            ref = np.array([np.mean(g * dx), np.mean(g * z)])
-            er, ez = axisym.ring_field(r, z, a, 0.0, form="kernel", kernel=kernel, length=h)
-            got = np.array([float(er), float(ez)])
-            assert np.all(np.abs(got - ref) <= 0.06 * np.abs(ref).max()), (a, r, z, got, ref)
+            soft = np.asarray(fn(far[:, 0], far[:, 1], a, 0.0, form="kernel", kernel=kernel, length=h))
+            bare = np.asarray(fn(far[:, 0], far[:, 1], a, 0.0))
+            np.testing.assert_allclose(soft, bare, rtol=1e-13, atol=1e-13 * np.abs(bare).max())
     er, ez = axisym.ring_field(0.3, 0.0, 0.3, 0.0, form="kernel", kernel=kernel, length=h)
     assert np.isfinite(float(er)) and float(er) > 0 and float(ez) == 0.0
 
@@ -173,38 +151,31 @@ def test_kernel_ring_regularisation(kernel):
 def test_self_ring_included_only_when_softened():
     """A lone ring: bare -> zero field (its diverging self term is left out); softened -> the
     finite self field, outward (hoop repulsion, E_r > 0, E_z = 0), equal to the pair function at
-    the ring's own position (field_at, which never excludes self). Its energy consistency
-    (-dU/dx = Q E with the self term) is in test_field_direct::test_field_is_minus_grad_potential."""
+    the ring's own position (field_at, which never excludes self), and to the ring of 3-D
+    cubic-softened points (scipy quadrature of the kernel formula, tests/_kernel_reference.py),
+    1e-9. Its energy consistency (-dU/dx = Q E with the self term) is in
+    test_field_direct::test_field_is_minus_grad_potential."""
+    from scipy import integrate
+
     x = jnp.array([[0.2, 0.1]])
     q = jnp.array([1e-9])
     assert np.all(np.asarray(electric_field(x, q, geometry="axisym")) == 0.0)
-    for kw in (dict(kernel="cubic", h=0.01),):
-        E = np.asarray(electric_field(x, q, geometry="axisym", **kw))
-        assert E[0, 0] > 0 and abs(E[0, 1]) < 1e-9 * E[0, 0]
-        np.testing.assert_allclose(E, np.asarray(field_at(x, x, q, geometry="axisym", **kw)), rtol=1e-14)
-        # reference: the model of axisym's docstring written in numpy/scipy: the exact ring
-        # potential (2/pi) K(m)/S with the geometry lifted, D2 = d^2 + eps2, S2 = s^2 + eps2,
-        # eps2 = e(d^2) + e(s^2), e(x^2) = h^2 exp(-2 P2(x/h)) - x^2, P2 the 2-D kernel-smeared
-        # line potential (from the kernel formula, tests/_kernel_reference.py); E_r = -dphi/dr
-        # at the ring's own position by central differences of that potential
-        a, z0, h = 0.2, 0.1, kw["h"]
+    kw = dict(kernel="cubic", h=0.01)
+    E = np.asarray(electric_field(x, q, geometry="axisym", **kw))
+    assert E[0, 0] > 0 and abs(E[0, 1]) < 1e-9 * E[0, 0]
+    np.testing.assert_allclose(E, np.asarray(field_at(x, x, q, geometry="axisym", **kw)), rtol=1e-14)
+    a, h = 0.2, kw["h"]
 
-        def e_lift(x2):
-            p2 = _softened(kw["kernel"], 2, np.sqrt(x2) / h)[1]
-            return h * h * np.exp(-2.0 * p2) - x2
+    def integrand(th):  # E_r of a ring element at azimuth 2 th, at the ring's own position
+        rho = 2 * a * np.sin(th)
+        g = _softened("cubic", 3, np.array([rho / h]))[0][0] / h**3
+        return g * 2 * a * np.sin(th) ** 2
 
-        def phi(r):
-            d2, s2 = (r - a) ** 2, (r + a) ** 2
-            eps2 = e_lift(d2) + e_lift(s2)
-            D2, S2 = d2 + eps2, s2 + eps2
-            return K_E * float(q[0]) * (2 / math.pi) * special.ellipk(1 - D2 / S2) / np.sqrt(S2)
-
-        dr = 1e-6 * a
-        er_ref = -(phi(a + dr) - phi(a - dr)) / (2 * dr)
-        np.testing.assert_allclose(E[0, 0], er_ref, rtol=1e-6)
-        # and the hoop field of a thin ring, lam/(4 pi eps0 a) (ln(8a/L) + O(1)): within 30 %
-        lam = float(q[0]) / (2 * math.pi * a)
-        assert 0.7 < E[0, 0] / (lam / (4 * math.pi * units.EPS0 * a) * math.log(8 * a / h)) < 1.3
+    ref = K_E * float(q[0]) * 2 / math.pi * integrate.quad(integrand, 0, math.pi / 2, points=[math.asin(h / (2 * a)), math.asin(h / a)], epsabs=0, epsrel=1e-12, limit=200)[0]
+    np.testing.assert_allclose(E[0, 0], ref, rtol=1e-9)
+    # and the hoop field of a thin ring, lam/(4 pi eps0 a) (ln(8a/L) + O(1)): within 30 %
+    lam = float(q[0]) / (2 * math.pi * a)
+    assert 0.7 < E[0, 0] / (lam / (4 * math.pi * units.EPS0 * a) * math.log(8 * a / h)) < 1.3
 
 
 def test_disc_on_axis_from_rings():
@@ -240,7 +211,7 @@ def test_gauss_law_axisym():
     top = np.stack([rs, np.full_like(rs, Z)], 1)
     bot = np.stack([rs, np.full_like(rs, -Z)], 1)
     # (kernel-smeared rings whose support stays on one side of the surface give the same field
-    # on it: they equal the bare ring beyond 2h, tested bitwise in test_kernel_ring_regularisation)
+    # on it: they equal the bare ring beyond 2h, test_kernel_ring_beyond_support_is_the_bare_ring)
     for kw in (dict(),):
         tgt = np.vstack([side, top, bot])
         E = np.asarray(field_at(tgt, src, Q, geometry="axisym", **kw))

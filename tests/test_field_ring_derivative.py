@@ -17,7 +17,7 @@ _SLOW = pytest.mark.slow
 # default suite: the leader-tip kernel only (the suite's 10-minute budget); the others are slow
 FORMS = [("kernel", "cubic"), pytest.param("plummer", None, marks=_SLOW), pytest.param("coulomb", None, marks=_SLOW),
          pytest.param("kernel", "wendland_c2", marks=_SLOW), pytest.param("kernel", "quintic", marks=_SLOW),
-         pytest.param("kernel", "wendland_c4", marks=_SLOW), pytest.param("alpha", None, marks=_SLOW)]
+         pytest.param("kernel", "wendland_c4", marks=_SLOW)]
 
 
 def _points(n=9, seed=0):

@@ -629,7 +629,7 @@ def test_potential_matches_direct(kw):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kw", [dict(kernel="cubic", h=0.02 * MM), dict(softening=0.01 * MM)])
+@pytest.mark.parametrize("kw", [dict(kernel="cubic", h=0.02 * MM), dict(kernel="plummer", h=0.01 * MM)])
 def test_softenings_axisym(kw):
     x, rng = _cloud("axisym", "uniform", seed=22)
     q = _charges(rng, N, "mixed")

@@ -59,6 +59,11 @@ def check_common(positions, charges, geometry, softening, kernel, h, mask, metho
     sv = concrete(softening)
     if sv is not None and not (np.isfinite(sv) and sv >= 0):
         raise ValueError(f"softening: expected a finite length >= 0 m, got {float(sv)!r}")
+    if geometry == "axisym" and kernel is None and (sv is None or float(sv) != 0.0):
+        raise ValueError(
+            f"softening: the paper's alpha form has no ring form in geometry 'axisym' (got "
+            f"softening={softening!r}); use kernel='plummer' with h=alpha (the exact ring of "
+            f"Plummer points) or an SPH kernel (the ring of kernel-softened points)")
     if kernel is not None and (not isinstance(kernel, str) or kernel not in KERNEL_CHOICES):
         raise ValueError(f"kernel: unknown value {kernel!r}; expected None or one of {list(KERNEL_CHOICES)}")
     if kernel is not None:

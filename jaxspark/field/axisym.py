@@ -8,12 +8,11 @@ d^2 = (r - a)^2 + dz^2, s^2 = (r + a)^2 + dz^2, m = 4 a r / s^2:
     E_r = Q / (4 pi eps0) (1 / (pi r s)) [K(m) - (a^2 - r^2 + dz^2) E(m) / d^2]       [V/m]
 
 K, E (scipy's parameter convention) come from a fixed-length arithmetic-geometric-mean loop fed
-k' = d/s (pure jnp, differentiable, float32-accurate next to the ring). Softened rings lift the
-geometry, d^2 -> d^2 + eps2, s^2 -> s^2 + eps2: ``"plummer"`` (and alpha in axisym) eps2 = L^2,
-exactly the ring of Plummer points; kernels eps2 = e(d^2) + e(s^2) with e from the 2-D line-charge
-kernel potential, exactly the bare ring where d >= support * h, finite on the particle's own ring,
-E_r = 0 on the axis, and exactly -grad phi. The field has a custom JVP from the closed-form second
-derivatives of phi.
+k' = d/s (pure jnp, differentiable, float32-accurate next to the ring). ``"plummer"`` lifts the
+geometry, d^2 -> d^2 + L^2, s^2 -> s^2 + L^2: exactly the ring of Plummer points (custom JVP from
+the closed-form second derivatives of phi). SPH kernels (form "kernel"): the ring of 3-D
+kernel-softened points, jaxspark.field.ring_points (the bare ring beyond the support). The
+paper's alpha form has no ring form here: refused.
 
 Derivations and the limits of the lifted-ring softening: docs/internals/field.axisym.md.
 """
@@ -28,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from ..kernels import softened_charge
+from . import ring_points
 
 if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
     from jaxtyping import Array, ArrayLike, Float
@@ -153,7 +153,9 @@ def _lift(u, v, form: str, kernel, length):
     if form == "coulomb":
         z = jnp.zeros_like(u)
         return z, None, None
-    if form in ("alpha", "plummer"):
+    if form == "alpha":
+        raise ValueError("form: the alpha form has no ring form in axisym; use 'plummer' or 'kernel'")
+    if form == "plummer":
         return jnp.broadcast_to(length * length, jnp.broadcast_shapes(jnp.shape(u), jnp.shape(length))), None, None
     if form == "kernel":
         eu, deu = _kernel_lift(u, length, kernel)
@@ -187,6 +189,8 @@ def ring_potential(r: Float[ArrayLike, "*s"], z: Float[ArrayLike, "*s"], a: Floa
 
     Broadcasts. With ``form="coulomb"`` a point on the ring's own wire gives 0 (skipped pair).
     """
+    if form == "kernel":
+        return ring_points.kernel_ring_potential(r, z, a, z0, kernel, length)
     dz, rm, rp, u, v = _geometry(r, z, a, z0)
     valid, d2, s2, m, kc, _, _ = _lifted(r, a, u, v, form, kernel, length)
     n = agm_iterations(jnp.result_type(d2)) if n_iter is None else n_iter
@@ -209,11 +213,15 @@ def ring_field(r: Float[ArrayLike, "*s"], z: Float[ArrayLike, "*s"], a: Float[Ar
     (leader tip, n = 46: rollout gradient 5.1x -> 3.4x the forward time, docs/gradients.md). :func:`_ring_field_plain` is the same value,
     differentiated by JAX through its operations (the reference of the tests).
     """
+    if form == "kernel":
+        return ring_points.kernel_ring_field(r, z, a, z0, kernel, length)
     return _ring_field_cj(r, z, a, z0, length, form, kernel, n_iter)
 
 
 def _ring_field_plain(r, z, a, z0, *, form: str = "coulomb", kernel=None, length=0.0, n_iter=None):
     """``ring_field`` without the custom derivative rule (JAX differentiates its operations)."""
+    if form == "kernel":
+        return ring_points.kernel_ring_field(r, z, a, z0, kernel, length)
     return _ring_field_value(r, z, a, z0, form, kernel, length, n_iter)[:2]
 
 
