@@ -26,7 +26,6 @@ from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .geometry import smoothing_dim
-from . import sph_axis
 from .kernels import Kernel, get_kernel
 
 __all__ = [
@@ -135,7 +134,7 @@ def ring_kernel(r_a: Float[ArrayLike, "..."], r_b: Float[ArrayLike, "..."], dz: 
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["k", "j", "valid", "seg", "alive", "positions", "h", "dx", "r", "w", "w_gather", "w_self",
-                 "grad_w", "f", "m2", "mm", "w_self_gather"],
+                 "grad_w", "f", "m2", "mm"],
     meta_fields=["geometry", "kernel", "n_phi"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -169,7 +168,6 @@ class PairGeometry:
     f: Optional[Float[Array, " C"]]
     m2: Optional[Float[Array, " C"]]
     mm: Optional[Float[Array, "C d d"]]
-    w_self_gather: Optional[Float[Array, " N"]]  # the density's own term (axisym: see sph_axis)
     geometry: str
     kernel: Kernel
     n_phi: int
@@ -215,12 +213,12 @@ def pair_geometry(positions: Float[Array, "N d"], h: Float[Array, " N"], idx: In
     r = _safe_sqrt(r2)
     hk = h[k]
     hp = 0.5 * (hk + h[j])
-    w = w_gather = w_self = grad_w = f = m2 = mm = w_self_gather = None
+    w = w_gather = w_self = grad_w = f = m2 = mm = None
     if geometry == "axisym":
         a, b = positions[k, 0], positions[j, 0]
         dz = positions[k, 1] - positions[j, 1]
         if gather:
-            w_gather = sph_axis.reflected_density_kernel(K, a, b, dz, hk)
+            w_gather = ring_kernel(a, b, dz, hk, K, n_phi)
         if derivatives:
             w, f0, f1, f2, f3 = ring_kernel(a, b, dz, hp, K, n_phi, derivatives=True)
             gr = a * f0 - b * f1  # <F (r_a - r_b cos phi)> = d Wbar / d r_a
@@ -238,7 +236,6 @@ def pair_geometry(positions: Float[Array, "N d"], h: Float[Array, " N"], idx: In
         if gather or symmetric or derivatives:
             rr = positions[:, 0]
             w_self = ring_kernel(rr, rr, jnp.zeros_like(rr), h, K, n_phi)
-            w_self_gather = sph_axis.reflected_density_kernel(K, rr, rr, jnp.zeros_like(rr), h, self_term=True)
     else:
         sig = K._sigma(d)
         if gather:
@@ -253,10 +250,9 @@ def pair_geometry(positions: Float[Array, "N d"], h: Float[Array, " N"], idx: In
                 mm = -grad_w[:, :, None] * dx[:, None, :]
         if gather or symmetric or derivatives:
             w_self = sig / h**d * K.f(jnp.zeros_like(h), d)
-            w_self_gather = w_self
     return PairGeometry(k=k, j=j, valid=valid, seg=seg, alive=alive, positions=positions, h=h, dx=dx, r=r, w=w,
                         w_gather=w_gather, w_self=w_self, grad_w=grad_w, f=f, m2=m2, mm=mm,
-                        w_self_gather=w_self_gather, geometry=geometry, kernel=K, n_phi=int(n_phi))
+                        geometry=geometry, kernel=K, n_phi=int(n_phi))
 
 
 def same_group(pg: PairGeometry, groups: Int[Array, " N"]) -> Bool[Array, " C"]:
@@ -283,7 +279,7 @@ def density_from(pg: PairGeometry, pair_mask: Optional[Bool[Array, " C"]] = None
     """N_k = sum_j W(r_kj, h_k) over alive j (and pair_mask), self term at alive k  [m^-D]."""
     w = _need(pg, "w_gather")
     contrib = jnp.where(_use(pg, pair_mask), w, 0.0)
-    return pg.segsum(contrib) + jnp.where(pg.alive, pg.w_self_gather, 0.0)
+    return pg.segsum(contrib) + jnp.where(pg.alive, pg.w_self, 0.0)
 
 
 def interpolate_from(pg: PairGeometry, values: Float[Array, "N F"], volumes: Float[Array, " N"],

@@ -30,7 +30,7 @@ LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
      ("jaxspark._version", "jaxspark._checks", "jaxspark.units", "jaxspark.geometry", "jaxspark.kernels",
       "jaxspark.validate", "jaxspark.observables", "jaxspark.state", "jaxspark.capacity")),
     ("numerics", "SPH sums, neighbour lists, radial profiles, the electric field",
-     ("jaxspark.sph", "jaxspark.sph_engine", "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
+     ("jaxspark.sph", "jaxspark.sph_engine", "jaxspark.sph_axis", "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
       "jaxspark.field.*")),
     ("physics", "transport coefficients, chemistry, particle refinement",
      ("jaxspark.transport", "jaxspark.chemistry", "jaxspark.chemistry.*", "jaxspark.refine")),

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from jaxspark import sph
+from jaxspark import sph, sph_axis
 
 D = 1.0e-4  # lattice spacing [m]
 
@@ -42,18 +42,21 @@ def _fields(x, z0, s):
 
 @pytest.mark.parametrize("h_over_d,row,r_over_h", CASES)
 def test_density_next_to_the_axis(h_over_d, row, r_over_h):
-    """n_k V_k = 1 with V_k = 2 pi r_k d^2 the ring's own volume: next to the axis equal to
+    """sph_axis.meridional_density: n_k V_k = 1 with V_k = 2 pi r_k d^2 the ring's own volume: next to the axis equal to
     its value in the bulk (2.5 h out) to 2e-4, and that within 5e-3 of 1 (the plane lattice's
     own SPH error: observed 5e-5 at h = 1.25 d, 3.4e-3 at h = 1.5 d)."""
     h = h_over_d * D
     x, idx = _lattice(h)
-    n = np.asarray(sph.density(x, h, idx, geometry="axisym"))
+    n = np.asarray(sph_axis.meridional_density(x, h, idx))
     nv = n * 2 * math.pi * x[:, 0] * D * D
+    n3 = np.asarray(sph.density(x, h, idx, geometry="axisym")) * 2 * math.pi * x[:, 0] * D * D
     k = int(np.argmin(np.abs(x[:, 0] - (row + 0.5) * D) + np.abs(x[:, 1])))
     assert abs(x[k, 0] / h - r_over_h) < 1e-9
     far = np.argmin(np.abs(x[:, 0] - 2.5 * h) + np.abs(x[:, 1]))  # 2.5 h inside the outer edge
     assert abs(nv[k] / nv[far] - 1.0) < 2e-4
     assert abs(nv[far] - 1.0) < 5e-3
+    if r_over_h == 0.4:  # the ring-averaged 3-D density is 0.79x here (it fits 3-D-uniform rings)
+        assert n3[k] < 0.85
 
 
 @pytest.mark.parametrize("r_over_h", [0.1, 0.5, 1.0, 2.0, 6.0])

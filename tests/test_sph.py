@@ -345,7 +345,7 @@ def test_axisym_operators_near_the_axis_converge():
     """Rings of uniform 3-D density (exact volumes), h = 1.5 a, a fixed region r < 0.3,
     |z| < 0.15 that holds the axis; references from the formulas (cylindrical coordinates):
     - A = 1 + 2 z: interpolated within the density error (2e-3), gradient exact (1e-10);
-    - grad r^2 = (2 r, 0): error < 0.1 h and falling;
+    - grad r^2 = (2 r, 0): exact (1e-10; the corrected gradient is the least-squares fit's);
     - corrected Laplacian (least-squares quadratic fit over the rings' points): lap z^2 = 2 and
       lap r^2 = 4 separately, exact (1e-8) at every ring, on the axis included;
     - Brookshaw: z^2 and r^2 within 5 % (its error near the axis; 1.3 % far from it);
@@ -375,13 +375,12 @@ def test_axisym_operators_near_the_axis_converge():
         g_ex = np.stack([2 * r, np.zeros_like(r)], 1)
         hs.append(h)
         e_grad.append(np.abs(out2["grad"][ev, 1] - g_ex[ev]).max())
-        assert e_grad[-1] < 0.1 * h
+        assert e_grad[-1] < 1e-10  # the least-squares gradient: exact for r^2 up to the axis
         lg = fl["gauss"][1][ev]
         e_gauss.append(np.abs(out1["lap_c"][ev, 1] - lg).max() / np.abs(lg).max())
         e_quad.append(np.abs(out1["lap"][ev, 1] - lg).max() / np.abs(lg).max())
     print(f"axisym near axis: gradient errors {e_grad} order {orders(hs, e_grad)}; Gaussian "
           f"Laplacian rel errors corrected {e_gauss} order {orders(hs, e_gauss)}, Brookshaw {e_quad}")
-    assert e_grad[1] < e_grad[0]
     assert e_gauss[1] < 5e-2 and np.all(orders(hs, e_gauss) > 1.7)
 
 
