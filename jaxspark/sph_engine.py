@@ -334,6 +334,13 @@ def gradient_from(pg: PairGeometry, values: Float[Array, "N F"], volumes: Float[
     """grad A_k = M_k^-1 sum_j V_j (A_j - A_k) grad_k W_kj (M = I where det M < 1e-3 or
     correct=False); needs derivatives=2 (1 if not correct)."""
     vj = jnp.where(_use(pg, pair_mask), volumes[pg.j], 0.0)
+    if correct and pg.geometry == "axisym":
+        # the first-order part of the least-squares quadratic fit over the source rings: exact
+        # for a + b z + c z^2 + e r^2 + f r z up to the axis (the matrix-corrected form is only
+        # first-order consistent there: 15 % off for grad r^2 at r = 0.4 h)
+        u, ok = _lsq_fit(pg, values, vj)
+        g = jnp.stack([u[:, 0], u[:, 1]], axis=-1) / pg.h[:, None, None]  # (N, K, 2)
+        return jnp.where(ok[:, None, None], g, _corrected_gradient(pg, values, vj, correct))
     return _corrected_gradient(pg, values, vj, correct)
 
 
@@ -392,6 +399,23 @@ def _features(pg: PairGeometry):
 def _lsq_laplacian(pg: PairGeometry, values, vj):
     """tr H_k of the weighted least-squares fit A_j - A_k ~ g.y + 1/2 y^T H y (weights
     -V_j F_kj >= 0, ring-averaged in axisym); Brookshaw where the fit is ill-posed."""
+    u, ok = _lsq_fit(pg, values, vj)
+    _, _, tr = _features_trace(pg)
+    hk2 = pg.h**2
+    lap = jnp.einsum("m,nmk->nk", jnp.asarray(tr, u.dtype), u) / hk2[:, None]
+    return jnp.where(ok[:, None], lap, _brookshaw(pg, values, vj))
+
+
+def _features_trace(pg: PairGeometry):
+    if pg.geometry == "axisym":
+        return None, None, np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.0])
+    d = pg.d
+    return None, None, np.array([0.0] * d + [1.0] * d + [0.0] * (d * (d - 1) // 2))
+
+
+def _lsq_fit(pg: PairGeometry, values, vj):
+    """(u, ok): the coefficients (N, M, K) of the weighted least-squares fit (features of
+    :func:`_features`, lengths in units of h_k) and where it is well posed (N,)."""
     fw, pp, tr = _features(pg)
     A = -pg.segsum(vj[:, None, None] * pp)  # (N, M, M), positive semi-definite
     diff = values[pg.j] - values[pg.k]  # (C, K)
@@ -405,9 +429,7 @@ def _lsq_laplacian(pg: PairGeometry, values, vj):
     eye = jnp.eye(A.shape[-1], dtype=A.dtype)
     u = jnp.linalg.solve(jnp.where(ok[:, None, None], An, eye), s[:, :, None] * rhs)
     u = s[:, :, None] * u  # (N, M, K): (g h, H h^2)
-    hk2 = pg.h**2
-    lap = jnp.einsum("m,nmk->nk", jnp.asarray(tr, u.dtype), u) / hk2[:, None]
-    return jnp.where(ok[:, None], lap, _brookshaw(pg, values, vj))
+    return u, ok
 
 
 def diffusion_from(pg: PairGeometry, counts: Float[Array, " N"], D: Float[Array, " N"],

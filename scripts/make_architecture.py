@@ -31,7 +31,8 @@ LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
       "jaxspark.validate", "jaxspark.observables", "jaxspark.state", "jaxspark.capacity")),
     ("numerics", "SPH sums, neighbour lists, radial profiles, the electric field (free space, "
      "and the bounded mesh field of a scene)",
-     ("jaxspark.sph", "jaxspark.sph_engine", "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
+     ("jaxspark.sph", "jaxspark.sph_engine", "jaxspark.sph_axis",
+      "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
       "jaxspark.field.*", "jaxspark.bounded")),
     ("physics", "transport coefficients, chemistry, particle refinement, photoionisation",
      ("jaxspark.transport", "jaxspark.chemistry", "jaxspark.chemistry.*", "jaxspark.refine",
