@@ -503,7 +503,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                   "nothing to resume", file=sys.stderr)
             return EXIT_OK
     units = dict(importlib.import_module("jaxspark.run").OBSERVABLE_UNITS)
-    units.update(scene.observable_units)  # the scene's own observers (their unit attributes)
+    units.update(getattr(scene, "observable_units", {}))  # the scene's own observers' units
 
     progress = _Progress(t_end=t_end, n_steps=n_steps, disable=args.no_progress,
                          t0=t0, step0=step0)

@@ -283,18 +283,22 @@ def test_multi_scene_and_registry():
     import jaxspark.scenes as scenes
 
     assert "leader-tip" in scenes.names()
-    sc = scenes.get("leader-tip", model="multi", n=60, seed=1)
+    sc = scenes.get("leader-tip", model="multi", n=60, seed=1, zone_electrons=-1)
     assert sc.species_names == ("e", "M+", "M-") and sc.chemistry == "air_morrow_lowke"
     st = sc.initial_state()
     alive = np.asarray(st.alive)
     # 60 particles and 30 free slots for spawned products
     assert st.positions.shape == (90, 2) and alive.sum() == 60
     assert np.all(np.asarray(st.counts)[alive] > 0)
-    # seed electrons inside the ionisation zone (4 of the 60), the rest outside it
+    # zone_electrons=-1: seed electrons inside the ionisation zone (max(4, 60 / 20) = 4 of the
+    # 60), the rest outside it; the default (0) puts none inside
     zone = lt.avalanche_zone(sc.initial.physics)
     rho = np.hypot(*np.asarray(st.positions).T)
     e = alive & (np.asarray(st.species) == 0)
     assert np.sum(e & (rho < zone.r_edge)) == 4
+    st0 = scenes.get("leader-tip", model="multi", n=60, seed=1).initial_state()
+    e0 = np.asarray(st0.alive) & (np.asarray(st0.species) == 0)
+    assert np.sum(e0 & (np.hypot(*np.asarray(st0.positions).T) < zone.r_edge)) == 0
     hash(sc)
     # a few steps: finite, and every reaction conserves charge, so the total charge is unchanged
     from jaxspark import simulate
