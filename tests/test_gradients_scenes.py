@@ -130,9 +130,10 @@ def _check(loss, names, theta0=None, modes=("reverse", "forward"), label=""):
 
 
 # scenes whose check costs > ~30 s of CPU (chemistry, the leader tip's momentum transport and
-# ring field, the planar front's 585 sheets with chemistry): slow set; every other registered
+# ring field, the planar front's 585 sheets with chemistry, the streamer benchmark's mesh field
+# over 2000 particles: 337 s): slow set; every other registered
 # scene, including any added later, runs by default
-SLOW_SCENES = ("avalanche", "leader-tip", "planar-front")
+SLOW_SCENES = ("avalanche", "leader-tip", "planar-front", "streamer-benchmark")
 
 
 # known failures, each with its reason (strict: the test fails once the scene is fixed, so the
