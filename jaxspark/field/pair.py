@@ -17,7 +17,8 @@ C = 1/(4 pi eps0) in "3d" and "axisym", 1/(2 pi eps0) in "2d" (charges per metre
   coulomb  g = 1/r^2                         p = -ln r
   alpha == plummer   g = 1/(r^2 + alpha^2)    p = -ln(r^2 + alpha^2)/2
   kernel   g = h^-2 M2(q)/q^2                 p = P2(q) - ln h   (line smeared over the 2-D kernel)
-"axisym" (rings): see jaxspark.field.axisym (alpha uses the Plummer ring with L = alpha).
+"axisym" (rings): see jaxspark.field.axisym (kernel rings are rings of 3-D kernel-softened
+points, jaxspark.field.ring_points; the alpha form is refused there: use kernel="plummer").
 
 Pairs with r = 0 (a particle with itself, coincident particles) contribute zero field in 3d/2d
 (the direction is undefined; a smeared charge exerts no force on its own centre). Their
