@@ -298,6 +298,19 @@ def _summary(traj, frame: int, centre_radius: float) -> dict:
     d = run_data(traj, frame)
     resolved = resolved_scene(traj.scene_toml)
     geometry = d["geometry"]
+    if geometry == "1d":  # sheets: no centre ball and no radial density; power per area
+        e = field_vectors(d)
+        p_k = np.where(d["alive"], np.asarray(particle_power(jnp.asarray(d["charges"]),
+                                                             jnp.asarray(d["velocities"]),
+                                                             jnp.asarray(e))), 0.0)
+        out = {"summary_frame": int(traj.step[frame]),
+               "centre": {"definition": "not defined for 1d slabs (sheets of charge per area)"},
+               "particle_power_W_m2": float(np.sum(p_k))}
+        try:
+            out["steady_state"] = _steady_state_block(traj, resolved)
+        except (KeyError, ValueError) as exc:
+            out["steady_state"] = {"evaluated": False, "error": str(exc)}
+        return out
     center = ((0.0, d["tip"]["z"]) if (d["tip"] is not None and geometry == "axisym")
               else tuple(np.zeros(d["positions"].shape[1])))
     p_k, dens, q_max, q_min = _frame_quantities(d, tuple(float(c) for c in center), float(centre_radius))

@@ -238,3 +238,30 @@ def test_field_panel_leaves_out_the_particles_field_without_space_charge(tmp_pat
         w.append(make_state(pos, np.full(8, 1e-12), geometry="2d"))
     e = plot._field_strength(plot.run_data(jio.read_h5md(path)))
     np.testing.assert_allclose(e, 5e6, rtol=1e-12)
+
+
+def test_summary_of_a_1d_slab_run(tmp_path):
+    """geometry "1d" (sheets): the summary has no centre ball or radial density, but the sheets'
+    power per area sum_k sigma_k v_k E_k with E the exact Gauss field of the sheets plus the
+    applied field (computed here from the formula: E(x) = E0 + (sum_{x_j < x} s_j - sum_{x_j >
+    x} s_j) / (2 eps0) for sheet charges s_j in C/m^2)."""
+    from jaxspark import diagnostics
+    from jaxspark import io as jio
+    from jaxspark.state import make_state
+
+    path = str(tmp_path / "s.h5")
+    rng = np.random.default_rng(4)
+    x = np.sort(rng.uniform(0.0, 1e-3, 6))[:, None]
+    counts = rng.uniform(1e12, 2e12, 6) * rng.choice([-1.0, 1.0], 6)
+    toml = ('scene = "x"\n[resolved]\ngeometry = "1d"\n[resolved.external]\nkind = "uniform"\n'
+            'vector = [-1e6]\n[resolved.solver]\nfield_kernel = "none"\n'
+            '[[resolved.species]]\nname = "q"\ncharge_number = 1\nsigned_counts = true\n')
+    st = make_state(x, counts, geometry="1d")
+    v = np.full((6, 1), 1e5)
+    with jio.H5MDWriter(path, n_particles=6, geometry="1d", scene_toml=toml) as w:
+        w.append(st._replace(velocities=jnp.asarray(v)))
+    out = diagnostics.summary(jio.read_h5md(path))
+    assert "diagnostics_error" not in out and "centre_power_W" not in out
+    s = units.ELEMENTARY_CHARGE * counts
+    e = np.array([-1e6 + (s[:k].sum() - s[k + 1:].sum()) / (2 * units.EPS0) for k in range(6)])
+    np.testing.assert_allclose(out["particle_power_W_m2"], np.sum(s * 1e5 * e), rtol=1e-9)
