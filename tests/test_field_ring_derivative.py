@@ -14,8 +14,10 @@ from jaxspark import units
 from jaxspark.field import axisym, electric_field
 
 _SLOW = pytest.mark.slow
-# default suite: the leader-tip kernel only (the suite's 10-minute budget); the others are slow
-FORMS = [("kernel", "cubic"), pytest.param("plummer", None, marks=_SLOW), pytest.param("coulomb", None, marks=_SLOW),
+# default suite: the Plummer ring, which keeps the closed-form rule (kernel rings are the rings of
+# 3-D kernel-softened points, jaxspark.field.ring_points, differentiated by JAX and checked
+# against central differences in tests/test_axis_ring.py); the others are slow
+FORMS = [("plummer", None), pytest.param("kernel", "cubic", marks=_SLOW), pytest.param("coulomb", None, marks=_SLOW),
          pytest.param("kernel", "wendland_c2", marks=_SLOW), pytest.param("kernel", "quintic", marks=_SLOW),
          pytest.param("kernel", "wendland_c4", marks=_SLOW)]
 
@@ -73,7 +75,7 @@ def test_ring_field_derivatives_match_autodiff_of_the_formula(form, kernel):
     assert abs(float(j_new) - float(j_old)) <= 1e-10 * abs(float(j_old))
 
 
-@pytest.mark.parametrize("form,kernel", [("kernel", "cubic"), pytest.param("plummer", None, marks=_SLOW)])
+@pytest.mark.parametrize("form,kernel", [("plummer", None), pytest.param("kernel", "cubic", marks=_SLOW)])
 def test_ring_field_gradient_matches_central_differences(form, kernel):
     """jax.grad of a weighted sum of field components vs central differences (step 1e-6 of the
     coordinate scale, 1e-7 relative of the pair length) in every input: relative 1e-6."""
@@ -97,7 +99,7 @@ def test_ring_field_derivative_under_vmap():
     """vmap over sets of targets of jax.grad equals the per-set gradients (1e-12)."""
     t, s, h = _points(n=6, seed=1)
     w = jnp.ones((2, 6, 6))
-    g = jax.jit(jax.grad(lambda t: _pair_sum(axisym.ring_field, "kernel", "cubic", t, s, h, w)))
+    g = jax.jit(jax.grad(lambda t: _pair_sum(axisym.ring_field, "plummer", None, t, s, h, w)))
     ts = jnp.stack([t, t * 1.1, t.at[:, 1].add(0.01)])
     gv = jax.jit(jax.vmap(g))(ts)
     for i in range(3):
@@ -125,7 +127,7 @@ def test_ring_field_second_order_matches_plain():
 
 
 def test_electric_field_axisym_gradient_matches_plain_pair_sum():
-    """The blocked direct sum (electric_field, axisym, cubic kernel, per-particle h, a masked
+    """The blocked direct sum (electric_field, axisym, Plummer rings, per-particle h, a masked
     particle): grad of sum(G . E) w.r.t. positions, charges and h equals JAX's derivative of an
     explicit all-pairs sum of the plain formula, 1e-10 relative; jacfwd agrees too."""
     n = 12
@@ -138,14 +140,14 @@ def test_electric_field_axisym_gradient_matches_plain_pair_sum():
     ke = 1.0 / (4.0 * math.pi * units.EPS0)
 
     def new(x, q, h):
-        E = electric_field(x, q, geometry="axisym", kernel="cubic", h=h, mask=mask)
+        E = electric_field(x, q, geometry="axisym", kernel="plummer", h=h, mask=mask)
         return jnp.sum(G * E)
 
     def old(x, q, h):
         qm = jnp.where(mask, q, 0.0)
         L = 0.5 * (h[:, None] + h[None, :])
         er, ez = axisym._ring_field_plain(x[:, 0][:, None], x[:, 1][:, None], x[:, 0][None, :],
-                                          x[:, 1][None, :], form="kernel", kernel="cubic", length=L)
+                                          x[:, 1][None, :], form="plummer", kernel=None, length=L)
         E = ke * jnp.stack([er @ qm, ez @ qm], axis=-1)
         return jnp.sum(G * E)
 

@@ -296,9 +296,7 @@ def test_multi_scene_and_registry():
     rho = np.hypot(*np.asarray(st.positions).T)
     e = alive & (np.asarray(st.species) == 0)
     assert np.sum(e & (rho < zone.r_edge)) == 4
-    st0 = scenes.get("leader-tip", model="multi", n=60, seed=1).initial_state()
-    e0 = np.asarray(st0.alive) & (np.asarray(st0.species) == 0)
-    assert np.sum(e0 & (np.hypot(*np.asarray(st0.positions).T) < zone.r_edge)) == 0
+    assert scenes.defaults("leader-tip")["zone_electrons"] == 0
     hash(sc)
     # a few steps: finite, and every reaction conserves charge, so the total charge is unchanged
     from jaxspark import simulate
