@@ -67,7 +67,7 @@ MUTATIONS = {
     ),
     "axis_reflection_removed": (
         "jaxspark/step.py",
-        "        pos = pos.at[:, 0].set(jnp.abs(pos[:, 0]))\n",
+        "            pos = pos.at[:, 0].set(jnp.abs(pos[:, 0]))\n",
         "",
         ["tests/test_axis_reflection.py", "tests/test_step_validation.py"],
     ),
@@ -98,6 +98,11 @@ def run_one(name: str, full: bool, timeout: float) -> dict:
                         error=f"mutation site found {text.count(old)} times (expected 1)")
         with open(target, "w", encoding="utf-8") as fh:
             fh.write(text.replace(old, new))
+        try:  # a mutation that breaks the syntax would be "caught" by any test: refuse it
+            compile(text.replace(old, new), path, "exec")
+        except SyntaxError as exc:
+            return dict(name=name, file=path, old=old, new=new, tests=tests, caught=None,
+                        error=f"the mutated file does not compile: {exc}")
         sel = ["tests"] if full else tests
         env = dict(os.environ, PYTHONPATH=tmp, XLA_FLAGS="--xla_cpu_multi_thread_eigen=false")
         cmd = [sys.executable, "-m", "pytest", *sel, "-x", "-q", "-m", "not slow",
