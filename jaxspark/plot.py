@@ -303,20 +303,17 @@ def _negative_profile(d: dict, prof):
 
     from .profiles import density_profile, particle_density
 
-    jnp_asarray = jnp.asarray
     nc = _negative_counts(d)
     if not np.any(nc > 0):
         return None
-    s_k = np.asarray(prof.particle_radius)
-    h = np.asarray(d["h"], float)
-    curve = density_profile(jnp_asarray(prof.radius), jnp_asarray(s_k), jnp_asarray(nc),
-                            jnp_asarray(h), mask=jnp_asarray(d["alive"]))
+    s_k, amounts = jnp.asarray(prof.particle_radius), jnp.asarray(nc)
+    h, alive = jnp.asarray(d["h"], float), np.asarray(d["alive"], bool)
+    curve = density_profile(jnp.asarray(prof.radius), s_k, amounts, h, mask=jnp.asarray(alive))
     pts = np.zeros_like(nc)
     sp = np.asarray(d["species"])
     for k in np.unique(sp[nc > 0]):  # the paper's N_ik: volumes from the particle's own species
-        sel = (sp == k) & np.asarray(d["alive"], bool)
-        pts = pts + np.asarray(particle_density(jnp_asarray(s_k), jnp_asarray(nc), jnp_asarray(h),
-                                                mask=jnp_asarray(sel)))
+        sel = jnp.asarray((sp == k) & alive)
+        pts = pts + np.asarray(particle_density(s_k, amounts, h, mask=sel))
     return np.asarray(curve), pts, nc > 0
 
 
