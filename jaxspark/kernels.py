@@ -273,16 +273,16 @@ class SoftenedCharge:
         assert first.pmin >= 0 and first.log_coef == 0.0
         c = (0.0,) * first.pmin + first.coefs
         assert len(c) < 2 or c[1] == 0.0, "a linear term would have an infinite gradient at q = 0"
-        out_inner = _horner(c[0::2], q2)
+        out_inner = horner(c[0::2], q2)
         if len(c) > 1:
-            out_inner = out_inner + q * _horner(c[1::2], q2)
+            out_inner = out_inner + q * horner(c[1::2], q2)
         # outer pieces and the Coulomb tail, each with q clamped into its own range
         # (where, not maximum: the tie-gradient of maximum is 1/2)
         vals = []
         for k, piece in enumerate(pieces[1:], start=1):
             b = self.breaks[k]
             on = q >= b
-            vals.append(_eval_laurent_jnp(piece, jnp.where(on, q, b), jnp.where(on, y, 1.0 / b)))
+            vals.append(laurent_value(piece, jnp.where(on, q, b), jnp.where(on, y, 1.0 / b)))
         if inside:  # caller guarantees q < support: the last piece is not cut off (no tail)
             out = vals[-1] if vals else out_inner
             for k in range(len(pieces) - 2, 0, -1):
@@ -308,7 +308,7 @@ class SoftenedCharge:
         return self._eval(self.pot, q2, lambda q, y: -jnp.log(q), inside)
 
 
-def _horner(coefs, x):
+def horner(coefs, x):
     """sum_i coefs[i] x^i by Horner's rule (coefs static floats)."""
     v = jnp.full_like(x, coefs[-1])
     for a in reversed(coefs[:-1]):
@@ -316,9 +316,9 @@ def _horner(coefs, x):
     return v
 
 
-def _eval_laurent_jnp(f: _Laurent, q, y):
+def laurent_value(f: _Laurent, q, y):
     """f at q (> 0) with y = 1/q supplied for the negative powers."""
-    v = _horner(f.coefs, q)
+    v = horner(f.coefs, q)
     if f.pmin > 0:
         v = v * q**f.pmin
     elif f.pmin < 0:

@@ -152,27 +152,8 @@ def _host_ints(x) -> np.ndarray:
         return np.array([int(v) for v in x])
 
 
-def _field_overflowed(carry) -> bool:
-    f = carry.get("field_overflow") if isinstance(carry, dict) else None
-    if f is None:
-        return False
-    try:
-        return bool(f)
-    except jax.errors.ConcretizationTypeError:  # traced by grad: primal not available
-        return False
-
-
-def _capacity_overflowed(carry) -> bool:
-    f = carry.get("capacity_overflow") if isinstance(carry, dict) else None
-    if f is None:
-        return False
-    try:
-        return bool(f)
-    except jax.errors.ConcretizationTypeError:  # traced by grad: primal not available
-        return False
-
-
 def _flag(carry, name) -> bool:
+    """The carry's boolean flag ``name`` on the host (False if absent, or traced by grad)."""
     f = carry.get(name) if isinstance(carry, dict) else None
     if f is None:
         return False
@@ -283,7 +264,7 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
                 state, nbrs = _grow_for_spawns(dyn, state, carry_new, tries, max_reallocations)
                 stepper = make_step(dyn)
                 continue
-            if _field_overflowed(carry_new):
+            if _flag(carry_new, "field_overflow"):
                 tries += 1
                 if tries > max_reallocations:
                     raise RuntimeError(f"tree interaction lists still overflow after {tries} "
@@ -296,7 +277,7 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
                 fn = _compiled_chunk(dyn, n_blocks, k)
                 continue
             if not _overflow(nbrs_new):
-                if _capacity_overflowed(carry_new):
+                if _flag(carry_new, "capacity_overflow"):
                     tries += 1
                     if tries > max_reallocations:
                         raise RuntimeError(f"refinement still lacks free slots after {tries} "

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..kernels import softened_charge
+from ..kernels import horner, laurent_value, softened_charge
 
 __all__ = ["carlson_rf_rd", "kernel_ring_potential", "kernel_ring_field", "ring_nodes"]
 
@@ -92,26 +92,6 @@ def carlson_rf_rd(x, y, z, n_iter: int | None = None):
     return rf, rd
 
 
-def _horner(coefs, x):
-    """sum_i coefs[i] x^i (static float coefficients)."""
-    v = jnp.full_like(x, coefs[-1])
-    for c in reversed(coefs[:-1]):
-        v = v * x + c
-    return v
-
-
-def _laurent(piece, q, y):
-    """A piece of a softened-charge function (q^pmin sum_i c_i q^i + log term) at q, y = 1/q."""
-    v = _horner(piece.coefs, q)
-    if piece.pmin > 0:
-        v = v * q**piece.pmin
-    elif piece.pmin < 0:
-        v = v * y ** (-piece.pmin)
-    if piece.log_coef:
-        v = v + piece.log_coef * jnp.log(q)
-    return v
-
-
 def _materialize(x, one):
     """x, computed once (``x / one``, one = 1 + 0 u): XLA:CPU duplicates cheap producers into
     every consumer fusion, but not through a floating division (see axisym._materialize)."""
@@ -123,16 +103,16 @@ def _piece_value(sc, pieces, k, q2):
     piece = pieces[k]
     if k == 0:
         c = (0.0,) * piece.pmin + piece.coefs
-        out = _horner(c[0::2], q2)
+        out = horner(c[0::2], q2)
         if len(c) > 1:
             pos = q2 > 0
             q = jnp.where(pos, q2 * jax.lax.rsqrt(jnp.where(pos, q2, 1.0)), 0.0)
-            out = out + q * _horner(c[1::2], q2)
+            out = out + q * horner(c[1::2], q2)
         return out
     b2 = sc.breaks[k] ** 2
     q2 = jnp.where(q2 > b2, q2, b2)  # rounding at the piece's lower end
     y = jax.lax.rsqrt(q2)
-    return _laurent(piece, q2 * y, y)
+    return laurent_value(piece, q2 * y, y)
 
 
 def _angle(x):
