@@ -100,8 +100,12 @@ class NeighborList:
     n_rebuilds () int32: rebuilds done by ``update`` since allocation.
     n_pairs () int32: pairs found at the last rebuild (may exceed capacity if overflowed).
     jmd: the jax-md NeighborList (None for the kdtree backend).
-    Static: cutoff (m, every pair closer than this is present), skin (m), box_size (tuple, m),
-    capacity, geometry, backend.
+    radius (N,) m: R_k; every pair with |x_k - x_j| < max(R_k, R_j) is present (all = cutoff
+    for a scalar-cutoff list).
+    Static: cutoff (m: a scalar list lists every pair closer than this; a per-particle list
+    keeps R_k <= cutoff), skin (m), box_size (tuple, m), capacity, geometry, backend,
+    per_particle (R_k set from a radius array), growth (R_k = growth x the radius asked for at
+    a rebuild), skin_fraction (a particle's skin is skin + skin_fraction x R_k).
     """
 
     idx: jax.Array
@@ -112,12 +116,16 @@ class NeighborList:
     n_rebuilds: jax.Array
     n_pairs: jax.Array
     jmd: Any
+    radius: jax.Array
     cutoff: float = jdc.static_field()
     skin: float = jdc.static_field()
     box_size: tuple = jdc.static_field()
     capacity: int = jdc.static_field()
     geometry: str = jdc.static_field()
     backend: str = jdc.static_field()
+    per_particle: bool = jdc.static_field(default=False)
+    growth: float = jdc.static_field(default=1.0)
+    skin_fraction: float = jdc.static_field(default=0.0)
 
     @property
     def did_buffer_overflow(self) -> jax.Array:
@@ -127,6 +135,17 @@ class NeighborList:
     @property
     def n_particles(self) -> int:
         return self.reference_positions.shape[0]
+
+    @property
+    def search_radius(self) -> jax.Array:
+        """(N,) m: S_k = R_k + skin_k; a rebuild lists the pairs closer than max(S_k, S_j)."""
+        return _search(self.radius, self.skin, self.skin_fraction)
+
+    @property
+    def particle_skin(self) -> jax.Array:
+        """(N,) m: skin_k = skin + skin_fraction R_k; update rebuilds once a particle moved
+        more than skin_k / 2 (skin_k grows with R_k, which keeps the rule exact)."""
+        return self.skin_fraction * self.radius + self.skin
 
 
 def overflowed(nbrs: NeighborList) -> jax.Array:
@@ -234,6 +253,104 @@ def _filter_dead(idx: jax.Array, alive: jax.Array, n: int) -> jax.Array:
     return jnp.where(ok[None, :], idx, n).astype(jnp.int32)
 
 
+def _search(radius, skin, skin_fraction):
+    """S_k = R_k + skin_fraction R_k + skin (this operation order: a uniform R with
+    skin_fraction = sigma gives the float of cutoff + sigma * cutoff, as a scalar list)."""
+    return radius + skin_fraction * radius + skin
+
+
+_EXACT_CLASSES = 16  # at most this many distinct search radii: one tree query per value
+_CLASS_RATIO = 2.0 ** 0.125  # else radius classes on this log grid
+
+
+def _radius_classes(s: np.ndarray) -> np.ndarray:
+    """A class label per radius: the distinct values if few, else log-binned."""
+    vals, inv = np.unique(s, return_inverse=True)
+    if vals.size <= _EXACT_CLASSES:
+        return inv
+    return np.floor(np.log(s / s.min()) / math.log(_CLASS_RATIO)).astype(np.int64)
+
+
+def _variable_pairs_host(pos, live, s):
+    """Ordered pairs (k, j), k != j, of live particles with |x_k - x_j| < max(S_k, S_j), sorted
+    by k. Directed edges k -> j with d < S_k come from one tree query per radius class (radius
+    = the class's largest S); a reverse edge j -> k is added where d >= S_j (not found from j)."""
+    from scipy.spatial import cKDTree
+
+    p = pos[live]
+    sl = s[live]
+    tree = cKDTree(p)
+    ks, js = [], []
+    labels = _radius_classes(sl)
+    for c in np.unique(labels):
+        members = np.flatnonzero(labels == c)
+        r_c = float(sl[members].max()) * (1 + 1e-9)  # a hair above: exact test below
+        rec = cKDTree(p[members]).sparse_distance_matrix(tree, r_c, output_type="ndarray")
+        ks.append(members[rec["i"]])
+        js.append(rec["j"].astype(np.int64))
+    k = np.concatenate(ks)
+    j = np.concatenate(js)
+    d2 = np.sum((p[k] - p[j]) ** 2, axis=1)
+    own = (k != j) & (d2 < sl[k] ** 2)
+    k, j, d2 = k[own], j[own], d2[own]
+    back = d2 >= sl[j] ** 2  # (j, k) not found from j's own radius
+    kk = np.concatenate([k, j[back]])
+    jj = np.concatenate([j, k[back]])
+    order = np.lexsort((jj, kk))
+    return live[kk[order]], live[jj[order]]
+
+
+def _pairs_host(pos, alive, s):
+    """(k, j) ordered pair arrays of the live particles (alive, finite), sorted by k, with
+    |x_k - x_j| < max(S_k, S_j); one query_pairs when every live S is the same (the scalar
+    list's search, bit for bit), else :func:`_variable_pairs_host`."""
+    from scipy.spatial import cKDTree
+
+    live = np.flatnonzero(alive & np.all(np.isfinite(pos), axis=1))
+    if live.size < 2:
+        e = np.zeros(0, np.int64)
+        return e, e
+    sl = s[live]
+    if np.all(sl == sl[0]):
+        tree = cKDTree(pos[live])
+        p = tree.query_pairs(float(sl[0]), output_type="ndarray")
+        k = live[p[:, 0]]
+        j = live[p[:, 1]]
+        kk = np.concatenate([k, j])
+        jj = np.concatenate([j, k])
+        order = np.argsort(kk, kind="stable")
+        return kk[order], jj[order]
+    return _variable_pairs_host(pos, live, s)
+
+
+def _kdtree_host_var(positions, alive, search, capacity):
+    pos = np.asarray(positions, dtype=np.float64)
+    n = pos.shape[0]
+    kk, jj = _pairs_host(pos, np.asarray(alive, dtype=bool), np.asarray(search, np.float64))
+    idx = np.full((2, capacity), n, dtype=np.int32)
+    m = min(kk.size, capacity)
+    idx[0, :m] = kk[:m]
+    idx[1, :m] = jj[:m]
+    return idx, np.int32(kk.size)
+
+
+def _kdtree_rebuild_var(positions, alive, search, capacity: int):
+    out = (jax.ShapeDtypeStruct((2, capacity), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32))
+    fn = lambda p, a, r: _kdtree_host_var(p, a, r, capacity)  # noqa: E731
+    return jax.pure_callback(fn, out, lax.stop_gradient(positions), alive,
+                             lax.stop_gradient(search), vmap_method="sequential")
+
+
+def _filter_far(idx: jax.Array, positions: jax.Array, search: jax.Array, n: int) -> jax.Array:
+    """Replace pairs with |x_k - x_j| >= max(S_k, S_j) by padding N (keeps the shape)."""
+    k = jnp.minimum(idx[0], n - 1)
+    j = jnp.minimum(idx[1], n - 1)
+    d2 = jnp.sum((positions[k] - positions[j]) ** 2, axis=1)
+    s = jnp.maximum(search[k], search[j])
+    ok = (idx[0] < n) & (d2 < s * s)
+    return jnp.where(ok[None, :], idx, n).astype(jnp.int32)
+
+
 def _kdtree_host(positions, alive, radius, capacity):
     from scipy.spatial import cKDTree
 
@@ -323,12 +440,57 @@ def resolve_backend(backend: str) -> str:
     return backend
 
 
+def _positive_length(name, v):
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a positive length in m, got {v!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise ValueError(f"{name}: expected a positive finite length in m, got {v!r}")
+    return v
+
+
+def _radii(radius, cutoff, growth: float, alive: np.ndarray, n: int):
+    """(cutoff, R (N,)) of a per-particle list: R = min(growth x radius, cutoff) on alive
+    particles (0 on dead ones); cutoff defaults to growth x the largest alive radius."""
+    rad = np.asarray(radius, dtype=float)
+    if rad.ndim == 0:
+        rad = np.full((n,), float(rad))
+    if rad.shape != (n,):
+        raise ValueError(f"radius: expected shape ({n},) (one radius per particle), got {rad.shape}")
+    bad = alive & ~(np.isfinite(rad) & (rad > 0))
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise ValueError(f"radius: expected positive finite lengths in m, particle {k} has {rad[k]!r}")
+    top = float(np.max(np.where(alive, rad, 0.0))) if np.any(alive) else 0.0
+    if cutoff is None:
+        cutoff = growth * top if top > 0 else 1.0
+    cutoff = _positive_length("cutoff", cutoff)
+    if top > cutoff * (1 + 1e-12):
+        raise ValueError(f"cutoff: {cutoff!r} m is below the largest radius {top!r} m")
+    R = np.where(alive, np.minimum(growth * np.where(alive, rad, 0.0), cutoff), 0.0)
+    return cutoff, R
+
+
+def _count_host(pos, alive, s) -> int:
+    live = alive & np.all(np.isfinite(pos), axis=1)
+    sl = s[live]
+    if sl.size < 2:
+        return 0
+    if np.all(sl == sl[0]):
+        return _count_pairs_host(pos, live, float(sl[0]))
+    return int(_pairs_host(pos, live, s)[0].size)
+
+
 def allocate(
     positions,
-    cutoff: float,
+    cutoff: Optional[float] = None,
     *,
+    radius=None,
+    growth: float = 1.0,
     geometry: str = "3d",
     skin: float = 0.0,
+    skin_fraction: float = 0.0,
     capacity_multiplier: float = 1.25,
     mask=None,
     backend: str = "auto",
@@ -338,26 +500,38 @@ def allocate(
 ) -> NeighborList:
     """Build a neighbour list on the host (not jit-able; shapes depend on the data).
 
-    positions (N, d) m; cutoff m: every pair closer than ``cutoff`` will be listed (use
-    support * max h); skin m >= 0: extra search radius so ``update`` can skip rebuilds until
-    a particle moves skin / 2; capacity_multiplier >= 1: room for growth of the pair count
+    positions (N, d) m. Either a scalar ``cutoff`` m: every pair closer than it is listed (use
+    support * max h); or a per-particle ``radius`` (N,) m (use support * h): R_k = min(growth *
+    radius_k, cutoff) and every pair with |x_k - x_j| < max(R_k, R_j) is listed, which covers
+    the gather h_k and the symmetric (h_k + h_j) / 2 kernels (cutoff then defaults to growth *
+    max radius and bounds every later R_k; growth >= 1: room for h to grow between rebuilds).
+    skin m >= 0, skin_fraction >= 0: a particle's skin is skin + skin_fraction * R_k; pairs are
+    searched within max(S_k, S_j), S = R + skin_k, so ``update`` can skip rebuilds until a
+    particle moves skin_k / 2; capacity_multiplier >= 1: room for growth of the pair count
     (then rounded up the 2^(1/4) ladder); mask (N,) bool alive; backend "auto" (kdtree on
     CPU, jax_md on accelerators: the kdtree rebuild is ~10x faster on CPU) | "jax_md" | "kdtree";
     box_margin m: room around the particles (default cutoff + skin + 10 % of the extent);
     min_capacity: lower bound on the pair capacity; cover: more position arrays (N, d) the
     box and the capacity must also accommodate (e.g. the end of a chunk that overflowed).
+    A per-particle jax_md list sizes its cells and capacity by the largest S and drops the
+    farther pairs at each rebuild (padding N): its capacity is that of a scalar list.
     """
     check_geometry(geometry)
     backend = resolve_backend(backend)
-    try:
-        cutoff = float(cutoff)
-    except (TypeError, ValueError):
-        raise ValueError(f"cutoff: expected a positive length in m, got {cutoff!r}") from None
-    if not (cutoff > 0 and math.isfinite(cutoff)):
-        raise ValueError(f"cutoff: expected a positive finite length in m, got {cutoff!r}")
+    per_particle = radius is not None
+    if not per_particle:
+        if cutoff is None:
+            raise ValueError("cutoff: expected a positive length in m (or a per-particle radius=)")
+        cutoff = _positive_length("cutoff", cutoff)
+    growth = float(growth)
+    if not (growth >= 1.0 and math.isfinite(growth)):
+        raise ValueError(f"growth: expected a finite factor >= 1, got {growth!r}")
     skin = float(skin)
     if not (skin >= 0 and math.isfinite(skin)):
         raise ValueError(f"skin: expected a finite length >= 0 m, got {skin!r}")
+    skin_fraction = float(skin_fraction)
+    if not (skin_fraction >= 0 and math.isfinite(skin_fraction)):
+        raise ValueError(f"skin_fraction: expected a finite number >= 0, got {skin_fraction!r}")
     capacity_multiplier = float(capacity_multiplier)
     if not capacity_multiplier >= 1.0:
         raise ValueError(f"capacity_multiplier: expected a number >= 1, got {capacity_multiplier!r}")
@@ -369,27 +543,38 @@ def allocate(
             raise ValueError(f"cover[{i}]: expected shape {pos.shape}, got {cp.shape}")
         sets.append(cp)
     n, d = pos.shape
-    radius = cutoff + skin
+    if per_particle:
+        cutoff, R = _radii(radius, cutoff, growth, alive, n)
+    else:
+        R = np.full((n,), cutoff)
+    S = _search(R, skin, skin_fraction)
+    s_max = float(_search(np.float64(cutoff), skin, skin_fraction))  # the largest S ever
     dtype = jnp.asarray(positions).dtype if hasattr(positions, "dtype") else jnp.result_type(float)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
+    statics = dict(cutoff=cutoff, skin=skin, geometry=geometry, backend=backend,
+                   per_particle=per_particle, growth=growth, skin_fraction=skin_fraction)
+    radius_j = jnp.asarray(R, dtype)
 
     if backend == "kdtree":
-        need = max(_count_pairs_host(s, alive, radius) for s in sets)
+        need = max(_count_host(s, alive, S) for s in sets)
         capacity = _int_ladder(max(need * capacity_multiplier, min_capacity, _MIN_CAPACITY),
                                _MIN_CAPACITY)
         ref = jnp.asarray(pos, dtype)
         alive_j = jnp.asarray(alive)
-        idx, count = _kdtree_rebuild(ref, alive_j, radius, capacity)
+        if per_particle:
+            idx, count = _kdtree_rebuild_var(ref, alive_j, _search(radius_j, skin, skin_fraction),
+                                             capacity)
+        else:
+            idx, count = _kdtree_rebuild(ref, alive_j, s_max, capacity)
         return NeighborList(
             idx=idx, reference_positions=ref, origin=jnp.zeros((d,), dtype),
             capacity_overflow=count > capacity, out_of_box=jnp.asarray(False),
-            n_rebuilds=jnp.asarray(0, jnp.int32), n_pairs=count, jmd=None,
-            cutoff=cutoff, skin=skin, box_size=tuple([math.inf] * d), capacity=capacity,
-            geometry=geometry, backend=backend,
+            n_rebuilds=jnp.asarray(0, jnp.int32), n_pairs=count, jmd=None, radius=radius_j,
+            box_size=tuple([math.inf] * d), capacity=capacity, **statics,
         )
 
-    origin, box = _choose_box(sets, alive, geometry, radius, box_margin)
+    origin, box = _choose_box(sets, alive, geometry, s_max, box_margin)
     box = tuple(float(b) for b in box)
     bound = _inside_bound(box)
 
@@ -398,7 +583,7 @@ def allocate(
         q = np.where(np.isfinite(q), q, 0.0)
         return np.where(alive[:, None], q, np.clip(q, 0.0, bound * (1 - 1e-9)))
 
-    fns, cl_fns, r_eff = _jaxmd_setup(box, radius)
+    fns, cl_fns, r_eff = _jaxmd_setup(box, s_max)
     everyone = np.ones(n, bool)  # jax-md hashes dead particles too (their pairs are dropped later)
     placed = [place(s) for s in sets]
     need_pairs = max(_count_pairs_host(q, everyone, r_eff) for q in placed)
@@ -431,25 +616,47 @@ def allocate(
         capacity = _int_ladder(capacity + 1, _MIN_CAPACITY)
         cell_cap = None if cell_cap is None else _int_ladder(cell_cap + 1, 1)
     idx = _filter_dead(jmd.idx, alive_j, n)
+    if per_particle:
+        idx = _filter_far(idx, shifted, _search(radius_j, skin, skin_fraction), n)
     return NeighborList(
         idx=idx, reference_positions=shifted + jnp.asarray(origin, dtype),
         origin=jnp.asarray(origin, dtype),
         capacity_overflow=jnp.asarray(jmd.did_buffer_overflow, bool),
         out_of_box=jnp.asarray(False), n_rebuilds=jnp.asarray(0, jnp.int32),
-        n_pairs=jnp.sum(idx[0] < n).astype(jnp.int32), jmd=jmd,
-        cutoff=cutoff, skin=skin, box_size=box, capacity=int(idx.shape[1]),
-        geometry=geometry, backend=backend,
+        n_pairs=jnp.sum(idx[0] < n).astype(jnp.int32), jmd=jmd, radius=radius_j,
+        box_size=box, capacity=int(idx.shape[1]), **statics,
     )
 
 
-def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] = None) -> NeighborList:
+def _radius_update(nbrs: NeighborList, radius, alive):
+    """(R at a rebuild (N,), h grew: rebuild (), a radius beyond the cutoff ()) for the radius
+    (N,) m a particle needs now (support * h). A per-particle list rebuilds once some R_k is
+    below min(sqrt(growth) radius_k, cutoff) and then sets R = min(growth radius, cutoff)."""
+    no = jnp.asarray(False)
+    if radius is None:
+        return nbrs.radius, no, no
+    need = jnp.where(alive, jnp.broadcast_to(jnp.asarray(radius, nbrs.radius.dtype),
+                                             nbrs.radius.shape), 0.0)
+    need = lax.stop_gradient(need)
+    too_big = jnp.any(alive & ~(need <= nbrs.cutoff * (1 + 1e-9)))
+    if not nbrs.per_particle:
+        return nbrs.radius, no, too_big
+    target = jnp.where(alive, jnp.minimum(nbrs.growth * need, nbrs.cutoff), nbrs.radius)
+    grew = jnp.any(alive & (jnp.minimum(math.sqrt(nbrs.growth) * need, nbrs.cutoff) > nbrs.radius))
+    return target, grew, too_big
+
+
+def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] = None,
+           radius: Optional[jax.Array] = None) -> NeighborList:
     """Update ``nbrs`` for new positions (N, d) m: jit-able, fixed shapes.
 
-    Rebuilds the pairs only if some (alive) particle moved more than skin / 2 since the last
-    rebuild (always if skin = 0). Sets the sticky flags on capacity overflow or on a particle
-    outside the box / not finite; never resizes (that is :func:`reallocate`'s job, on the host).
-    mask (N,) bool alive: dead particles are held at their last reference position and their
-    pairs are dropped at the rebuild.
+    Rebuilds the pairs only if some (alive) particle moved more than skin_k / 2 since the last
+    rebuild (always if the skin is 0), or, for a per-particle list given ``radius`` (N,) m (the
+    radius each particle needs now: support * h), if some radius grew past R_k / sqrt(growth);
+    a rebuild sets R = min(growth * radius, cutoff). Sets the sticky flags on capacity overflow,
+    a radius beyond the cutoff, or a particle outside the box / not finite; never resizes (that
+    is :func:`reallocate`'s job, on the host). mask (N,) bool alive: dead particles are held at
+    their last reference position and their pairs are dropped at the rebuild.
     """
     n = nbrs.n_particles
     if positions.shape != nbrs.reference_positions.shape:
@@ -467,25 +674,31 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
     finite = jnp.all(jnp.isfinite(pos))
     # a non-finite position must not poison the list's reference: fall back to the old one
     pos = jnp.where(jnp.isfinite(pos), pos, nbrs.reference_positions)
-    if nbrs.skin > 0:
+    if nbrs.skin > 0 or nbrs.skin_fraction > 0:
         moved2 = jnp.sum((pos - nbrs.reference_positions) ** 2, axis=1)
-        rebuild = jnp.any(moved2 > (0.5 * nbrs.skin) ** 2)
+        rebuild = jnp.any(moved2 > (0.5 * nbrs.particle_skin) ** 2)
     else:
         rebuild = jnp.asarray(True)
-    radius = nbrs.cutoff + nbrs.skin
+    target, grew, too_big = _radius_update(nbrs, radius, alive)
+    rebuild = rebuild | grew
 
     if nbrs.backend == "kdtree":
         def do_rebuild(_):
-            idx, count = _kdtree_rebuild(pos, alive, radius, nbrs.capacity)
-            return idx, pos, count, count > nbrs.capacity, None
+            if nbrs.per_particle:
+                idx, count = _kdtree_rebuild_var(
+                    pos, alive, _search(target, nbrs.skin, nbrs.skin_fraction), nbrs.capacity)
+            else:
+                idx, count = _kdtree_rebuild(pos, alive, nbrs.cutoff + nbrs.skin, nbrs.capacity)
+            return idx, pos, count, count > nbrs.capacity, target
 
         def keep(_):
-            return nbrs.idx, nbrs.reference_positions, nbrs.n_pairs, jnp.asarray(False), None
+            return (nbrs.idx, nbrs.reference_positions, nbrs.n_pairs, jnp.asarray(False),
+                    nbrs.radius)
 
-        idx, ref, count, over, _ = lax.cond(rebuild, do_rebuild, keep, None)
+        idx, ref, count, over, rad = lax.cond(rebuild, do_rebuild, keep, None)
         return _dc.replace(
-            nbrs, idx=idx, reference_positions=ref, n_pairs=count,
-            capacity_overflow=nbrs.capacity_overflow | over,
+            nbrs, idx=idx, reference_positions=ref, n_pairs=count, radius=rad,
+            capacity_overflow=nbrs.capacity_overflow | over | too_big,
             out_of_box=nbrs.out_of_box | ~finite,
             n_rebuilds=nbrs.n_rebuilds + rebuild.astype(jnp.int32),
         )
@@ -497,27 +710,32 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
     def do_rebuild(_):
         jmd = nbrs.jmd.update(shifted)
         idx = _filter_dead(jmd.idx, alive, n)
-        return idx, pos, jmd, jnp.sum(idx[0] < n).astype(jnp.int32)
+        if nbrs.per_particle:
+            idx = _filter_far(idx, pos, _search(target, nbrs.skin, nbrs.skin_fraction), n)
+        return idx, pos, jmd, jnp.sum(idx[0] < n).astype(jnp.int32), target
 
     def keep(_):
-        return nbrs.idx, nbrs.reference_positions, nbrs.jmd, nbrs.n_pairs
+        return nbrs.idx, nbrs.reference_positions, nbrs.jmd, nbrs.n_pairs, nbrs.radius
 
-    idx, ref, jmd, count = lax.cond(rebuild, do_rebuild, keep, None)
+    idx, ref, jmd, count, rad = lax.cond(rebuild, do_rebuild, keep, None)
     return _dc.replace(
-        nbrs, idx=idx, reference_positions=ref, jmd=jmd, n_pairs=count,
-        capacity_overflow=nbrs.capacity_overflow | jnp.asarray(jmd.did_buffer_overflow, bool),
+        nbrs, idx=idx, reference_positions=ref, jmd=jmd, n_pairs=count, radius=rad,
+        capacity_overflow=(nbrs.capacity_overflow | jnp.asarray(jmd.did_buffer_overflow, bool)
+                           | too_big),
         out_of_box=nbrs.out_of_box | ~inside | ~finite,
         n_rebuilds=nbrs.n_rebuilds + rebuild.astype(jnp.int32),
     )
 
 
-def reallocate(positions, nbrs: NeighborList, *, mask=None, cover: Sequence = (),
+def reallocate(positions, nbrs: NeighborList, *, mask=None, cover: Sequence = (), radius=None,
                capacity_multiplier: float = 1.25, box_margin: Optional[float] = None) -> NeighborList:
     """A fresh list for ``positions`` with ``nbrs``'s cutoff, skin, geometry and backend (host).
 
     If ``nbrs`` overflowed its capacity, the new capacity is at least one ladder rung above
     the old one even if ``positions`` need fewer pairs (the overflow happened later in a chunk);
     ``cover``: the chunk's failed end positions, so the box and capacity include them too.
+    A per-particle list takes ``radius`` (N,) m (default: R / growth of ``nbrs``); its cutoff
+    grows to growth * max radius where a radius exceeds it.
     Raises ValueError if positions are not finite (a real blow-up, not an overflow).
     """
     min_cap = 0
@@ -525,21 +743,31 @@ def reallocate(positions, nbrs: NeighborList, *, mask=None, cover: Sequence = ()
         min_cap = max(int(nbrs.capacity) + 1, int(nbrs.n_pairs))
     cover = [c for c in cover if np.all(np.isfinite(np.asarray(c)[np.asarray(mask, bool)]
                                                   if mask is not None else np.asarray(c)))]
+    cutoff, rad, extra = nbrs.cutoff, None, {}
+    if nbrs.per_particle:
+        rad = np.asarray(nbrs.radius) / nbrs.growth if radius is None else np.asarray(radius, float)
+        alive = np.ones(rad.shape, bool) if mask is None else np.asarray(mask, bool)
+        top = float(np.max(np.where(alive & np.isfinite(rad), rad, 0.0)))
+        if top > cutoff:
+            cutoff = nbrs.growth * top
+        extra = dict(radius=rad, growth=nbrs.growth)
     return allocate(
-        positions, nbrs.cutoff, geometry=nbrs.geometry, skin=nbrs.skin,
-        capacity_multiplier=capacity_multiplier, mask=mask, backend=nbrs.backend,
-        box_margin=box_margin, min_capacity=min_cap, cover=cover,
+        positions, cutoff, geometry=nbrs.geometry, skin=nbrs.skin,
+        skin_fraction=nbrs.skin_fraction, capacity_multiplier=capacity_multiplier, mask=mask,
+        backend=nbrs.backend, box_margin=box_margin, min_capacity=min_cap, cover=cover, **extra,
     )
 
 
-def neighbor_pairs(positions, cutoff: float, *, geometry: str = "3d", mask=None,
-                   backend: str = "auto", capacity_multiplier: float = 1.0) -> NeighborList:
+def neighbor_pairs(positions, cutoff: Optional[float] = None, *, radius=None,
+                   geometry: str = "3d", mask=None, backend: str = "auto",
+                   capacity_multiplier: float = 1.0) -> NeighborList:
     """Host convenience: a ready list for ``positions`` whose overflow flag is checked (False).
 
-    Every pair closer than ``cutoff`` [m] is in ``result.idx`` (2, capacity); pads are N.
+    Every pair closer than ``cutoff`` [m] (or than max(radius_k, radius_j) with a per-particle
+    ``radius`` (N,) m) is in ``result.idx`` (2, capacity); pads are N.
     """
-    nbrs = allocate(positions, cutoff, geometry=geometry, mask=mask, backend=backend,
-                    capacity_multiplier=max(1.0, capacity_multiplier))
+    nbrs = allocate(positions, cutoff, radius=radius, geometry=geometry, mask=mask,
+                    backend=backend, capacity_multiplier=max(1.0, capacity_multiplier))
     if bool(overflowed(nbrs)):  # cannot happen by construction; never hand out a bad list
         raise RuntimeError("neighbor_pairs: freshly allocated list overflowed (a bug)")
     return nbrs

@@ -182,34 +182,52 @@ def neighbor_backend(scene: Scene) -> str:
     return b
 
 
+def _neighbor_growth(scene: Scene) -> float:
+    """Room for h to grow between list rebuilds: solver.h_max_factor with adaptive h, else 1."""
+    return float(scene.solver.h_max_factor) if scene.solver.adapt_h else 1.0
+
+
+def _neighbor_radius(scene: Scene, h):
+    """support x h [m], per particle: the radius each particle's SPH sums need."""
+    from .kernels import get_kernel
+
+    return get_kernel(scene.solver.sph_kernel).support * h
+
+
 def _allocate_neighbors(scene: Scene, state: State, capacity_multiplier: float = 1.0):
+    """A per-particle list (R_k = growth x support x h_k, skin neighbor_skin x R_k) whose cutoff
+    support x max(h) x growth bounds every later R_k (and, through _adapt_h, h)."""
     from . import neighbors
 
     cutoff = _neighbor_cutoff(scene, state.h)
     span = max(hi - lo for lo, hi in scene.domain)
     return neighbors.allocate(
         state.positions, cutoff, geometry=scene.geometry,
+        radius=_neighbor_radius(scene, np.asarray(state.h)), growth=_neighbor_growth(scene),
         capacity_multiplier=scene.solver.neighbor_capacity * capacity_multiplier,
-        skin=scene.solver.neighbor_skin * cutoff, mask=state.alive,
+        skin_fraction=scene.solver.neighbor_skin, mask=state.alive,
         backend=neighbor_backend(scene), box_margin=span + cutoff,
     )
 
 
 def reallocate_neighbors(scene: Scene, start: State, failed_nbrs, end: State):
-    """A larger list for a chunk that overflowed: from its start state, covering its end."""
+    """A larger list for a chunk that overflowed: from its start state, covering its end (radii
+    from the larger of the start and end h)."""
     from . import neighbors
 
     span = max(hi - lo for lo, hi in scene.domain)
+    h = np.maximum(np.asarray(start.h), np.asarray(end.h))
+    radius = _neighbor_radius(scene, np.where(np.isfinite(h), h, np.asarray(start.h)))
     return neighbors.reallocate(start.positions, failed_nbrs, mask=start.alive,
-                                cover=(end.positions,),
+                                cover=(end.positions,), radius=radius,
                                 capacity_multiplier=scene.solver.neighbor_capacity,
                                 box_margin=span + failed_nbrs.cutoff)
 
 
-def _update_neighbors(nbrs, positions, alive):
+def _update_neighbors(nbrs, positions, alive, radius=None):
     from . import neighbors
 
-    return neighbors.update(positions, nbrs, mask=alive)
+    return neighbors.update(positions, nbrs, mask=alive, radius=radius)
 
 
 def _overflowed(nbrs):
@@ -906,7 +924,7 @@ def _stage(scene, state, env, params, tau, nbrs):
         tab = _tables(scene, state, params)
         dx, *_ = _move(scene, state, env, params, 0.5 * tau, tab, 0.5 * tau)
         half = state._replace(positions=_reflect_axis(scene, state.positions + dx))
-        nbrs = _maybe_update(scene, nbrs, half.positions, half.alive)
+        nbrs = _maybe_update(scene, nbrs, half.positions, half.alive, half.h)
         env = environment(scene, half, params, nbrs)
         # diffusion and pressure at the stage start, on the half-step list: a new geometry
         pairs = pair_geometry(scene, state, nbrs) if scene.needs_density else None
@@ -922,18 +940,22 @@ def _reflect_axis(scene, pos):
     return pos
 
 
-def _maybe_update(scene, nbrs, positions, alive):
+def _maybe_update(scene, nbrs, positions, alive, h=None):
+    """The list updated for positions (and, given h, rebuilt where h grew past its radii)."""
     if nbrs is None:
         return None
-    return _update_neighbors(nbrs, positions, alive)
+    radius = None if h is None else _neighbor_radius(scene, h)
+    return _update_neighbors(nbrs, positions, alive, radius)
 
 
 def _adapt_h(scene, state, nbrs):
     """h_k = eta (1/N_k)^(1/d) from the particle's own species (fixed Newton iterations; every
-    species in one loop over same-species pairs; clamped at cutoff / support)."""
+    species in one loop over same-species pairs; clamped at R_k / support of a per-particle
+    list, else at cutoff / support)."""
     if not scene.solver.adapt_h:
         return state
     from . import sph
+    from .kernels import get_kernel
 
     eng = _engine()
     sv = scene.solver
@@ -941,6 +963,9 @@ def _adapt_h(scene, state, nbrs):
                            geometry=scene.geometry, kernel=sv.sph_kernel, gather=False,
                            symmetric=False)  # separations only
     lo, hi = sph.smoothing_length_bounds(nbrs, sv.sph_kernel)
+    if getattr(nbrs, "per_particle", False):  # h_k <= R_k / support: the list stays valid
+        hi = jnp.log(jnp.where(state.alive, nbrs.radius, jnp.exp(hi))
+                     / get_kernel(sv.sph_kernel).support)
     h = eng.adapt_from(pg, state.h, float(sv.h_eta), int(sv.h_iterations), lo, hi,
                        pair_mask=eng.same_group(pg, state.species))
     return state._replace(h=jnp.where(state.alive, h, state.h))
@@ -982,7 +1007,7 @@ def _refine(scene, state, params, nbrs, env):
     def rebuild(nb):  # forced (a daughter may sit within skin / 2 of its slot's old place)
         ref_pos = jnp.where(new.alive[:, None], jnp.inf, nb.reference_positions)
         return _update_neighbors(dataclasses.replace(nb, reference_positions=ref_pos),
-                                 new.positions, new.alive)
+                                 new.positions, new.alive, _neighbor_radius(scene, new.h))
 
     nbrs = jax.lax.cond(changed, rebuild, lambda nb: nb, nbrs)
     env = jax.lax.cond(changed, lambda s: environment(scene, s, params, nbrs),
@@ -996,7 +1021,7 @@ def make_step_fn(scene: Scene):
     def step(state: State, params, nbrs=None, t_stop=jnp.inf):
         dtype = state.positions.dtype
         t_stop = jnp.asarray(t_stop, dtype)
-        nbrs = _maybe_update(scene, nbrs, state.positions, state.alive)
+        nbrs = _maybe_update(scene, nbrs, state.positions, state.alive, state.h)
         state = _adapt_h(scene, state, nbrs)
         env0 = environment(scene, state, params, nbrs)
         state, nbrs, env0, capacity_overflow = _refine(scene, state, params, nbrs, env0)
@@ -1011,14 +1036,14 @@ def make_step_fn(scene: Scene):
             field_overflow = env0.field_overflow | fo
         else:
             s1, l1, nbrs, fo1 = _stage(scene, state, env0, params, 0.5 * dt, nbrs)
-            nbrs = _maybe_update(scene, nbrs, s1.positions, s1.alive)
+            nbrs = _maybe_update(scene, nbrs, s1.positions, s1.alive, s1.h)
             env1 = environment(scene, s1, params, nbrs)
             s2, l2 = chemistry_stage(scene, s1, env1, params, dt)
             spawn_flags = {k: l2.pop(k) for k in ("spawn_overflow", "spawn_need") if k in l2}
             if scene.photoionisation is not None:
                 s2, l2 = _photoionisation_stage(scene, s2, env1, params, dt, l2)
             if spawn_flags:  # spawned particles: a new list and pair geometry
-                nbrs = _maybe_update(scene, nbrs, s2.positions, s2.alive)
+                nbrs = _maybe_update(scene, nbrs, s2.positions, s2.alive, s2.h)
                 env2 = environment(scene, s2, params, nbrs)
             else:
                 # chemistry changes counts only: s2 has s1's positions, h, alive and list
