@@ -296,7 +296,7 @@ def _variable_pairs_host(pos, live, s):
     back = d2 >= sl[j] ** 2  # (j, k) not found from j's own radius
     kk = np.concatenate([k, j[back]])
     jj = np.concatenate([j, k[back]])
-    order = np.lexsort((jj, kk))
+    order = np.argsort(kk, kind="stable")
     return live[kk[order]], live[jj[order]]
 
 

@@ -153,6 +153,16 @@ class _Inputs:
                         f"list cutoff {self.nbrs.cutoff!r} m (sums would be truncated); reallocate "
                         "the list with a larger cutoff"
                     )
+                cr = _concrete(getattr(self.nbrs, "radius", None)) if getattr(
+                    self.nbrs, "per_particle", False) else None
+                if cr is not None:
+                    over = ca & (self.kernel.support * ch > cr * (1 + 1e-9))
+                    if np.any(over):
+                        k = int(np.argmax(over))
+                        raise ValueError(
+                            f"h: support * h = {self.kernel.support * ch[k]!r} m at particle {k} "
+                            f"exceeds its list radius {cr[k]!r} m (sums would be truncated); "
+                            "update or reallocate the list with the new radii")
         if int(n_phi) != n_phi or int(n_phi) < 1:
             raise ValueError(f"n_phi: expected an integer >= 1 (Gauss nodes per panel), got {n_phi!r}")
         self.n_phi = int(n_phi)
@@ -243,8 +253,9 @@ def adapt_smoothing_length(positions: Float[Array, "N d"], h0: float | Float[Arr
     included; axisym uses the plane ring density, d = 2; see the module docstring). Each step
     divides by max(g', 0.2) and is limited to |dx| <= 1, so an isolated particle (no root: its
     h only grows) moves by at most a factor e per iteration; h is clamped to [h_min, h_max].
-    h_max defaults to cutoff / support when ``pairs`` is the NeighborList (so sums are never
-    truncated); pass it yourself with a bare index array. Masked-out particles keep h0.
+    h_max defaults to cutoff / support when ``pairs`` is the NeighborList (R_k / support per
+    particle for a per-particle list), so sums are never truncated; pass it yourself with a
+    bare index array. Masked-out particles keep h0.
     Fixed iteration count: jit / vmap / grad-able (reverse mode through the loop).
     """
     a = _Inputs(positions, h0, pairs, geometry, kernel, mask, 1, check_cutoff=False)
@@ -254,6 +265,12 @@ def adapt_smoothing_length(positions: Float[Array, "N d"], h0: float | Float[Arr
     if int(n_iter) != n_iter or int(n_iter) < 0:
         raise ValueError(f"n_iter: expected an integer >= 0, got {n_iter!r}")
     lo, hi = smoothing_length_bounds(a.nbrs, a.kernel, h_min, h_max)
+    if getattr(a.nbrs, "per_particle", False) and h_max is None:  # h_k <= R_k / support
+        positions, h0, idx, alive = a.arrays
+        hi_k = jnp.minimum(jnp.log(a.nbrs.radius / a.kernel.support), hi)
+        hi_k = jnp.where(alive, hi_k, hi)
+        pg = _separations(positions, h0, idx, alive, a.geometry, a.kernel)
+        return eng.adapt_from(pg, h0, eta, int(n_iter), lo, hi_k)
     return _adapt(*a.arrays, eta=eta, n_iter=int(n_iter), lo=lo, hi=hi, **a.static)
 
 

@@ -194,3 +194,82 @@ def test_sph_sums_on_two_resolution_cloud_equal_dense_sums(geometry):
     fine = np.asarray(nbrs.idx[0])[np.asarray(nbrs.idx[0]) < 150]
     coarse_cut = _brute(x, np.full(n, CUBIC.support * 0.16), np.ones(n, bool))
     assert fine.size < 0.5 * sum(1 for a, _ in coarse_cut if a < 150)
+
+
+def _scalar_list(scene, state, capacity_multiplier=1.0):
+    """The step's list as a scalar cutoff support x max(h) (x h_max_factor with adaptive h)."""
+    from jaxspark.step import _neighbor_cutoff, neighbor_backend
+
+    cutoff = _neighbor_cutoff(scene, state.h)
+    span = max(hi - lo for lo, hi in scene.domain)
+    return neighbors.allocate(
+        state.positions, cutoff, geometry=scene.geometry,
+        capacity_multiplier=scene.solver.neighbor_capacity * capacity_multiplier,
+        skin=scene.solver.neighbor_skin * cutoff, mask=state.alive,
+        backend=neighbor_backend(scene), box_margin=span + cutoff)
+
+
+def _run_both(monkeypatch, scene):
+    import jaxspark
+    import jaxspark.step as stepmod
+
+    stepmod.make_step.cache_clear()
+    per = jaxspark.simulate(scene)
+    assert stepmod.make_step(scene).neighbors(scene.initial_state()).per_particle
+    monkeypatch.setattr(stepmod, "_allocate_neighbors", _scalar_list)
+    stepmod.make_step.cache_clear()
+    try:
+        scalar = jaxspark.simulate(scene)
+    finally:
+        stepmod.make_step.cache_clear()
+    return per, scalar
+
+
+def test_step_uniform_h_scene_equals_scalar_cutoff_list(monkeypatch):
+    """Uniform h: the per-particle list is the scalar list's pair set in the same order, so the
+    run is bit for bit the same."""
+    import jaxspark.scenes as scenes
+
+    sc = scenes.get("gaussian-drift", n_per_axis=9, t_end=1e-11)
+    assert np.ptp(np.asarray(sc.initial_state().h)) == 0.0
+    per, scalar = _run_both(monkeypatch, sc)
+    for name in ("positions", "counts", "h"):
+        np.testing.assert_array_equal(np.asarray(getattr(per.state, name)),
+                                      np.asarray(getattr(scalar.state, name)))
+
+
+def test_step_adaptive_h_equals_scalar_cutoff_list_to_round_off(monkeypatch):
+    """Adaptive h (h spreads after the first step): the per-particle list holds every pair with
+    a nonzero kernel weight, so the run equals the scalar list's to round-off."""
+    import dataclasses
+
+    import jaxspark.scenes as scenes
+
+    base = scenes.get("gaussian-drift", n_per_axis=9, t_end=1e-11)
+    sc = base.replace(solver=dataclasses.replace(base.solver, adapt_h=True))
+    per, scalar = _run_both(monkeypatch, sc)
+    assert np.ptp(np.asarray(per.state.h)[np.asarray(per.state.alive)]) > 0
+    for name in ("positions", "counts", "h"):
+        np.testing.assert_allclose(np.asarray(getattr(per.state, name)),
+                                   np.asarray(getattr(scalar.state, name)), rtol=1e-12, atol=0)
+
+
+def test_adapt_h_clamped_per_particle_and_truncation_refused():
+    """sph.adapt_smoothing_length on a per-particle list keeps h_k <= R_k / support (a large
+    eta wants every h larger), so the density stays the dense sum; an h beyond R_k raises."""
+    x, h = _two_resolution(120, 80, "2d", seed=9)
+    n = len(h)
+    nbrs = neighbors.allocate(x, radius=CUBIC.support * h, growth=1.5, geometry="2d",
+                              backend="kdtree")
+    h_new = np.asarray(sph.adapt_smoothing_length(x, h, nbrs, eta=4.0, geometry="2d"))
+    cap = np.asarray(nbrs.radius) / CUBIC.support
+    assert np.all(h_new <= cap * (1 + 1e-12)) and np.any(h_new > h * 1.4)
+    k, j = np.nonzero(~np.eye(n, dtype=bool))
+    dense = jnp.asarray(np.stack([k, j]).astype(np.int32))
+    np.testing.assert_allclose(np.asarray(sph.density(x, h_new, nbrs, geometry="2d")),
+                               np.asarray(sph.density(x, h_new, dense, geometry="2d")),
+                               rtol=1e-12, atol=0)
+    bad = h.copy()
+    bad[3] = 1.6 * h[3]
+    with pytest.raises(ValueError, match="exceeds its list radius"):
+        sph.density(x, bad, nbrs, geometry="2d")
