@@ -238,6 +238,7 @@ def test_step_uniform_h_scene_equals_scalar_cutoff_list(monkeypatch):
                                       np.asarray(getattr(scalar.state, name)))
 
 
+@pytest.mark.slow  # two step compilations (~40 s on 2 cores)
 def test_step_adaptive_h_equals_scalar_cutoff_list_to_round_off(monkeypatch):
     """Adaptive h (h spreads after the first step): the per-particle list holds every pair with
     a nonzero kernel weight, so the run equals the scalar list's to round-off."""
