@@ -160,6 +160,8 @@ def main():
     )
     if "streamer_benchmark" in old:
         out["streamer_benchmark"] = old["streamer_benchmark"]
+    if "backends" not in sections and "machine" in old:  # the rows keep their own record
+        out["machine"] = old["machine"]
     if "backends" in sections:
         out["rows"] = rows = []
         for geometry in args.geometries:
@@ -175,7 +177,8 @@ def main():
                 rows[-2]["density_s"] = rows[-1]["density_s"]
                 print(f"  density sum {geometry} N={n}: {rows[-1]['density_s']:.4f} s")
     if "streamer" in sections:
-        out["streamer_benchmark"] = bench_streamer(max(int(args.streamer_steps), 1))
+        out["streamer_benchmark"] = dict(bench_streamer(max(int(args.streamer_steps), 1)),
+                                         machine=B.machine())
     B.write_json(args.out, out)
     print("wrote", args.out)
 
