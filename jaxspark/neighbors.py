@@ -351,6 +351,14 @@ def _filter_far(idx: jax.Array, positions: jax.Array, search: jax.Array, n: int)
     return jnp.where(ok[None, :], idx, n).astype(jnp.int32)
 
 
+def _compact(idx: jax.Array, n: int, capacity: int):
+    """((2, capacity) the valid pairs of idx moved to the front, padding N; their count)."""
+    valid = idx[0] < n
+    sel = jnp.nonzero(valid, size=capacity, fill_value=idx.shape[1])[0]
+    padded = jnp.concatenate([idx, jnp.full((2, 1), n, idx.dtype)], axis=1)
+    return padded[:, sel].astype(jnp.int32), jnp.sum(valid).astype(jnp.int32)
+
+
 def _kdtree_host(positions, alive, radius, capacity):
     from scipy.spatial import cKDTree
 
@@ -497,6 +505,7 @@ def allocate(
     box_margin: Optional[float] = None,
     min_capacity: int = 0,
     cover: Sequence = (),
+    min_candidates: int = 0,
 ) -> NeighborList:
     """Build a neighbour list on the host (not jit-able; shapes depend on the data).
 
@@ -513,8 +522,9 @@ def allocate(
     box_margin m: room around the particles (default cutoff + skin + 10 % of the extent);
     min_capacity: lower bound on the pair capacity; cover: more position arrays (N, d) the
     box and the capacity must also accommodate (e.g. the end of a chunk that overflowed).
-    A per-particle jax_md list sizes its cells and capacity by the largest S and drops the
-    farther pairs at each rebuild (padding N): its capacity is that of a scalar list.
+    A per-particle jax_md list sizes its cells and its candidate list by the largest S (the
+    jax-md list's capacity, at least ``min_candidates``), drops the farther pairs at each
+    rebuild and compacts the rest into ``idx`` (capacity: the per-particle pair count).
     """
     check_geometry(geometry)
     backend = resolve_backend(backend)
@@ -587,8 +597,8 @@ def allocate(
     everyone = np.ones(n, bool)  # jax-md hashes dead particles too (their pairs are dropped later)
     placed = [place(s) for s in sets]
     need_pairs = max(_count_pairs_host(q, everyone, r_eff) for q in placed)
-    capacity = _int_ladder(max(need_pairs * capacity_multiplier, min_capacity, _MIN_CAPACITY),
-                           _MIN_CAPACITY)
+    capacity = _int_ladder(max(need_pairs * capacity_multiplier, min_capacity, min_candidates,
+                               _MIN_CAPACITY), _MIN_CAPACITY)
     cell_cap = None
     if cl_fns is not None:
         need_cell = max(_cell_occupancy(q, box, r_eff) for q in placed)
@@ -616,14 +626,22 @@ def allocate(
         capacity = _int_ladder(capacity + 1, _MIN_CAPACITY)
         cell_cap = None if cell_cap is None else _int_ladder(cell_cap + 1, 1)
     idx = _filter_dead(jmd.idx, alive_j, n)
+    over = jnp.asarray(jmd.did_buffer_overflow, bool)
     if per_particle:
+        need = max(_count_host(s, alive, S) for s in sets)
+        pair_cap = _int_ladder(max(need * capacity_multiplier, min_capacity, _MIN_CAPACITY),
+                               _MIN_CAPACITY)
         idx = _filter_far(idx, shifted, _search(radius_j, skin, skin_fraction), n)
+        idx, count = _compact(idx, n, min(pair_cap, int(idx.shape[1])))
+        over = over | (count > idx.shape[1])
+    else:
+        count = jnp.sum(idx[0] < n).astype(jnp.int32)
     return NeighborList(
         idx=idx, reference_positions=shifted + jnp.asarray(origin, dtype),
         origin=jnp.asarray(origin, dtype),
-        capacity_overflow=jnp.asarray(jmd.did_buffer_overflow, bool),
+        capacity_overflow=over,
         out_of_box=jnp.asarray(False), n_rebuilds=jnp.asarray(0, jnp.int32),
-        n_pairs=jnp.sum(idx[0] < n).astype(jnp.int32), jmd=jmd, radius=radius_j,
+        n_pairs=count, jmd=jmd, radius=radius_j,
         box_size=box, capacity=int(idx.shape[1]), **statics,
     )
 
@@ -712,16 +730,20 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
         idx = _filter_dead(jmd.idx, alive, n)
         if nbrs.per_particle:
             idx = _filter_far(idx, pos, _search(target, nbrs.skin, nbrs.skin_fraction), n)
-        return idx, pos, jmd, jnp.sum(idx[0] < n).astype(jnp.int32), target
+            idx, count = _compact(idx, n, nbrs.capacity)
+        else:
+            count = jnp.sum(idx[0] < n).astype(jnp.int32)
+        return idx, pos, jmd, count, target, count > nbrs.capacity
 
     def keep(_):
-        return nbrs.idx, nbrs.reference_positions, nbrs.jmd, nbrs.n_pairs, nbrs.radius
+        return (nbrs.idx, nbrs.reference_positions, nbrs.jmd, nbrs.n_pairs, nbrs.radius,
+                jnp.asarray(False))
 
-    idx, ref, jmd, count, rad = lax.cond(rebuild, do_rebuild, keep, None)
+    idx, ref, jmd, count, rad, over = lax.cond(rebuild, do_rebuild, keep, None)
     return _dc.replace(
         nbrs, idx=idx, reference_positions=ref, jmd=jmd, n_pairs=count, radius=rad,
         capacity_overflow=(nbrs.capacity_overflow | jnp.asarray(jmd.did_buffer_overflow, bool)
-                           | too_big),
+                           | over | too_big),
         out_of_box=nbrs.out_of_box | ~inside | ~finite,
         n_rebuilds=nbrs.n_rebuilds + rebuild.astype(jnp.int32),
     )
@@ -744,13 +766,15 @@ def reallocate(positions, nbrs: NeighborList, *, mask=None, cover: Sequence = ()
     cover = [c for c in cover if np.all(np.isfinite(np.asarray(c)[np.asarray(mask, bool)]
                                                   if mask is not None else np.asarray(c)))]
     cutoff, rad, extra = nbrs.cutoff, None, {}
+    if nbrs.per_particle and nbrs.jmd is not None and bool(nbrs.capacity_overflow):
+        extra["min_candidates"] = int(nbrs.jmd.idx.shape[1]) + 1  # the candidates may have overflowed
     if nbrs.per_particle:
         rad = np.asarray(nbrs.radius) / nbrs.growth if radius is None else np.asarray(radius, float)
         alive = np.ones(rad.shape, bool) if mask is None else np.asarray(mask, bool)
         top = float(np.max(np.where(alive & np.isfinite(rad), rad, 0.0)))
         if top > cutoff:
             cutoff = nbrs.growth * top
-        extra = dict(radius=rad, growth=nbrs.growth)
+        extra.update(radius=rad, growth=nbrs.growth)
     return allocate(
         positions, cutoff, geometry=nbrs.geometry, skin=nbrs.skin,
         skin_fraction=nbrs.skin_fraction, capacity_multiplier=capacity_multiplier, mask=mask,

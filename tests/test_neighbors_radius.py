@@ -91,9 +91,19 @@ def test_jax_md_per_particle_masks_far_pairs():
     assert not bool(neighbors.overflowed(nbrs))
     assert _pair_set(nbrs) == _brute(x, R, alive)
     assert int(nbrs.n_pairs) == len(_brute(x, R, alive))
+    # idx holds the per-particle pairs only: a smaller capacity than jax-md's candidate list
+    assert nbrs.idx.shape == (2, nbrs.capacity) and nbrs.capacity < nbrs.jmd.idx.shape[1]
+    update = jax.jit(neighbors.update)
     y = x + 1e-3
-    up = jax.jit(neighbors.update)(jnp.asarray(y), nbrs, jnp.asarray(alive))
-    assert _pair_set(up) == _brute(y, R, alive)
+    up = update(jnp.asarray(y), nbrs, jnp.asarray(alive), jnp.asarray(R))
+    assert _pair_set(up) == _brute(y, R, alive) and not bool(neighbors.overflowed(up))
+    # larger radii (within the cutoff): more pairs than the compacted capacity, flagged
+    grown = np.minimum(2.0 * R, nbrs.cutoff)
+    up = update(jnp.asarray(y), nbrs, jnp.asarray(alive), jnp.asarray(grown))
+    assert bool(up.capacity_overflow)
+    fixed = neighbors.reallocate(y, up, mask=alive, radius=grown)
+    assert not bool(neighbors.overflowed(fixed)) and fixed.capacity > nbrs.capacity
+    assert _pair_set(fixed) == _brute(y, grown, alive)
 
 
 def test_update_skin_rule_and_radius_growth():
