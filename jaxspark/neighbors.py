@@ -2,7 +2,8 @@
 
 A :class:`NeighborList` is a pytree holding a symmetric sparse pair list ``idx`` (2, capacity)
 int32 (row 0 = the particle k a pair term belongs to, row 1 = its neighbour j; padding = N), both
-orders present, no self pairs, and every pair with |x_k - x_j| < ``cutoff`` [m] guaranteed present.
+orders present, no self pairs, and every pair with |x_k - x_j| < ``cutoff`` [m] guaranteed present
+(with a per-particle ``radius`` R (N,) [m]: every pair with |x_k - x_j| < max(R_k, R_j)).
 
 Life cycle (shapes are chosen on the host, updates are jit-able)::
 
