@@ -56,6 +56,7 @@ FIELD_KERNELS = (None, "plummer", "cubic", "wendland_c2")
 TRANSPORT_INTEGRATORS = ("euler", "midpoint")
 DRIFT_SCHEMES = ("explicit", "semi_implicit")
 CHEMISTRY_COUPLINGS = ("conservative", "local", "kernel_local")
+DENSITY_FORMS = ("particle", "count_weighted")
 #: names of the time-step limiters, in the order their index is recorded (StepInfo.limiter)
 LIMITERS = ("cfl", "acceleration", "dielectric", "diffusion", "chemistry", "dt_max", "t_end", "fixed",
             "fallback")
@@ -307,6 +308,11 @@ class Solver:
     theta). The driver grows it automatically when a chunk's tree lists overflow.
     refinement: None or a :class:`jaxspark.refine.Refinement` (adaptive splitting / merging of
     particles every ``refinement.every`` steps; the driver grows the state's spare slots).
+    density: the SPH volume and own-species density of the step: "particle" (V_k = 1 / N_k,
+    N_k = sum_j W_kj over same-species particles; own density c_k N_k) or "count_weighted"
+    (n_s(x_k) = sum_{j in s} c_j W_kj, V_k = |c_k| / sum_{j in s_k} |c_j| W_kj: smooth where
+    counts jump, e.g. at a refinement boundary; jaxspark.sph_engine.count_volume_from);
+    None: "count_weighted" with ``refinement``, else "particle" (``density_form``).
     spare_capacity: when spawned reaction products ("kernel_local") find no free slot, the
     driver grows the State to (1 + spare_capacity) x its size and recomputes the chunk; 0: no
     growth, such a reaction is an error naming it and its species (jaxspark.products).
@@ -339,6 +345,14 @@ class Solver:
     tree_capacity: Optional[Any] = None
     refinement: Optional[Any] = None
     spare_capacity: float = 1.0
+    density: Optional[str] = None
+
+    @property
+    def density_form(self) -> str:
+        """The density the step uses: ``density``, or its default (see the class docstring)."""
+        if self.density is not None:
+            return self.density
+        return "count_weighted" if self.refinement is not None else "particle"
 
     def __post_init__(self):
         if self.refinement is not None:
@@ -359,6 +373,8 @@ class Solver:
                        f"one of {TRANSPORT_INTEGRATORS}")
         if self.drift_scheme not in DRIFT_SCHEMES:
             raise _err("Solver.drift_scheme", self.drift_scheme, f"one of {DRIFT_SCHEMES}")
+        if self.density is not None and self.density not in DENSITY_FORMS:
+            raise _err("Solver.density", self.density, f"None or one of {DENSITY_FORMS}")
         if self.chemistry_coupling not in CHEMISTRY_COUPLINGS:
             raise _err("Solver.chemistry_coupling", self.chemistry_coupling, f"one of {CHEMISTRY_COUPLINGS}")
         _check_nonneg("Solver.softening", self.softening)

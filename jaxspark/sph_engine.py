@@ -33,6 +33,8 @@ __all__ = [
     "pair_geometry",
     "same_group",
     "density_from",
+    "count_density_from",
+    "count_volume_from",
     "interpolate_from",
     "gradient_from",
     "laplacian_from",
@@ -280,6 +282,62 @@ def density_from(pg: PairGeometry, pair_mask: Optional[Bool[Array, " C"]] = None
     w = _need(pg, "w_gather")
     contrib = jnp.where(_use(pg, pair_mask), w, 0.0)
     return pg.segsum(contrib) + jnp.where(pg.alive, pg.w_self, 0.0)
+
+
+def count_density_from(pg: PairGeometry, counts: Float[Array, " N"], groups: Int[Array, " N"],
+                       n_groups: int, absolute: bool = False) -> Float[Array, "N G"]:
+    """n_g(x_k) = sum_{j in g} c_j W_kj over alive j, self term c_k W_kk at alive k (symmetric
+    h_kj, the kernel of :func:`interpolate_from`), every group g < n_groups in one pass
+    [entities m^-D]; absolute: |c_j| instead of c_j."""
+    c = jnp.abs(counts) if absolute else counts
+    vals = jnp.where(groups[:, None] == jnp.arange(n_groups)[None, :], c[:, None], 0.0)
+    return interpolate_from(pg, vals, jnp.ones_like(counts))
+
+
+@jax.custom_jvp
+def _quotient(x, y):
+    """x / y whose derivative is (dx - (x / y) dy) / y: finite wherever x / y and 1 / y are
+    (the default rule forms x / y^2, which overflows for |y| < 1e-154)."""
+    return x / y
+
+
+@_quotient.defjvp
+def _quotient_jvp(primals, tangents):
+    x, y = primals
+    dx, dy = tangents
+    q = x / y
+    return q, (dx - q * dy) / y
+
+
+def count_volume_from(pg: PairGeometry, counts: Float[Array, " N"], groups: Int[Array, " N"],
+                      n_groups: int, number_density: Optional[Float[Array, " N"]] = None):
+    """The count-weighted SPH volumes and group densities, in one pass over the pairs.
+
+    Returns (volume (N,), densities (N, G)): V_k = |c_k| / A_k with A_k = sum_{j in g_k} |c_j|
+    W_kj (self included; :func:`count_density_from`), so sum_k V_k n(x_k) is the SPH quadrature
+    of the count-weighted density; densities[:, g] = sum_{j in g} c_j W_kj, the own column
+    g_k replaced by c_k / V_k = sign(c_k) A_k (equal to the signed sum unless a group mixes
+    count signs). Where A_k = 0 (a particle with no counts among neighbours with none) V_k is
+    the particle form 1 / N_k (:func:`density_from` over same-group pairs, or
+    ``number_density`` when given); dead particles get V = 1. Needs w (and w_gather unless
+    number_density is given). Scale-safe derivatives (counts ~1e-250 are fine).
+    """
+    G = int(n_groups)
+    onehot = groups[:, None] == jnp.arange(G)[None, :]
+    cols = jnp.concatenate([jnp.where(onehot, counts[:, None], 0.0),
+                            jnp.where(onehot, jnp.abs(counts)[:, None], 0.0)], axis=1)
+    got = interpolate_from(pg, cols, jnp.ones_like(counts))  # (N, 2G): signed, absolute
+    signed = got[:, :G]
+    A = jnp.sum(jnp.where(onehot, got[:, G:], 0.0), axis=1)
+    ok = pg.alive & (A > 0)
+    n_own = (density_from(pg, groups[pg.k] == groups[pg.j]) if number_density is None
+             else number_density)
+    n_own = jnp.where(pg.alive & (n_own > 0), n_own, 1.0)
+    volume = jnp.where(ok, _quotient(jnp.abs(counts), jnp.where(ok, A, 1.0)), 1.0 / n_own)
+    volume = jnp.where(pg.alive, volume, 1.0)
+    own = jnp.where(ok, jnp.sign(counts) * A, counts * n_own)
+    densities = jnp.where(onehot, own[:, None], signed)
+    return volume, densities
 
 
 def interpolate_from(pg: PairGeometry, values: Float[Array, "N F"], volumes: Float[Array, " N"],

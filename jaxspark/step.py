@@ -321,13 +321,17 @@ def environment(scene: Scene, state: State, params, nbrs, pairs=None) -> Env:
         # N_k from the particle's own species: one pass over same-species pairs
         own_N = eng.density_from(pairs, eng.same_group(pairs, state.species))
         own_N = jnp.where(state.alive, own_N, 1.0)
-        volume = 1.0 / own_N
-        # sum_j c_j W_kj over species-i neighbours, all species in one pass: interpolate the
-        # columns (c N) [species i] with volumes V (a column is 0 off its species)
-        own = state.counts * own_N
-        vals = jnp.stack([jnp.where(masks[i], own, 0.0) for i in range(S)], axis=-1)
-        ni = eng.interpolate_from(pairs, vals, volume)
-        densities = jnp.where(state.species[:, None] == jnp.arange(S)[None, :], own[:, None], ni)
+        if sv.density_form == "count_weighted":
+            # V_k = |c_k| / sum_j |c_j| W_kj (own species); n_s = sum_{j in s} c_j W_kj
+            volume, densities = eng.count_volume_from(pairs, state.counts, state.species, S, own_N)
+        else:
+            volume = 1.0 / own_N
+            # sum_j c_j W_kj over species-i neighbours, all species in one pass: interpolate the
+            # columns (c N) [species i] with volumes V (a column is 0 off its species)
+            own = state.counts * own_N
+            vals = jnp.stack([jnp.where(masks[i], own, 0.0) for i in range(S)], axis=-1)
+            ni = eng.interpolate_from(pairs, vals, volume)
+            densities = jnp.where(state.species[:, None] == jnp.arange(S)[None, :], own[:, None], ni)
     else:
         own_N = jnp.ones((n,), dtype)
         volume = jnp.ones((n,), dtype)
