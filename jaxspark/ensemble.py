@@ -115,6 +115,22 @@ def _stack_states(states):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *states)
 
 
+def _raise_on_slot_overflow(carry, M: int) -> None:
+    """RuntimeError naming the members whose refinement or spawned products ran out of free
+    slots (the ensemble does not grow the State, unlike jaxspark.simulate)."""
+    for flag, what, fix in (
+            ("capacity_overflow", "a refinement pass found too few free slots",
+             "give the states spare slots (jaxspark.refine.grown_state / jaxspark.capacity.grow) "
+             "or run the members with jaxspark.simulate, which grows them"),
+            ("spawn_overflow", "spawned reaction products found no free slot",
+             "give the states spare slots (jaxspark.capacity.grow) or run the members with "
+             "jaxspark.simulate, which grows them")):
+        hit = np.asarray(carry[flag])[:M] if flag in carry else None
+        if hit is not None and hit.any():
+            raise RuntimeError(f"ensemble: {what} in members {np.nonzero(hit)[0].tolist()} "
+                               f"(the run would go on with fewer particles than asked); {fix}")
+
+
 def _allocate_common(scene: Scene, states, capacity_multiplier: float):
     """One neighbour list covering every member's positions (box and capacity)."""
     from . import neighbors
@@ -274,6 +290,7 @@ def ensemble(scene: Scene, keys=None, params=None, *, states=None, t_end: Option
         raise RuntimeError(f"ensemble: neighbour list still overflows after {max_reallocations} "
                            "reallocations (members "
                            f"{np.nonzero(ovf[:M])[0].tolist()})")
+    _raise_on_slot_overflow(carry, M)
     out_states = st
     n_steps = taken
     obs = {name: np.concatenate([np.asarray(jax.device_get(r[name])) for r in rows], axis=1)

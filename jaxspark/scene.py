@@ -311,8 +311,9 @@ class Solver:
     density: the SPH volume and own-species density of the step: "particle" (V_k = 1 / N_k,
     N_k = sum_j W_kj over same-species particles; own density c_k N_k) or "count_weighted"
     (n_s(x_k) = sum_{j in s} c_j W_kj, V_k = |c_k| / sum_{j in s_k} |c_j| W_kj: smooth where
-    counts jump, e.g. at a refinement boundary; jaxspark.sph_engine.count_volume_from);
-    None: "count_weighted" with ``refinement``, else "particle" (``density_form``).
+    counts jump, e.g. at a refinement boundary; jaxspark.sph_engine.count_volume_from; its
+    diffusion acts on the kernel-smoothed density, docs/benchmarks/refinement_convergence.json);
+    None: "particle" (``density_form``).
     spare_capacity: when spawned reaction products ("kernel_local") find no free slot, the
     driver grows the State to (1 + spare_capacity) x its size and recomputes the chunk; 0: no
     growth, such a reaction is an error naming it and its species (jaxspark.products).
@@ -350,9 +351,7 @@ class Solver:
     @property
     def density_form(self) -> str:
         """The density the step uses: ``density``, or its default (see the class docstring)."""
-        if self.density is not None:
-            return self.density
-        return "count_weighted" if self.refinement is not None else "particle"
+        return "particle" if self.density is None else self.density
 
     def __post_init__(self):
         if self.refinement is not None:

@@ -321,3 +321,15 @@ def test_gradient_of_split_and_merge_operations():
     g = float(jax.grad(f)(0.0))
     fd = (float(f(1e-6)) - float(f(-1e-6))) / 2e-6
     assert abs(g - fd) <= 1e-6 * abs(fd)
+
+
+@pytest.mark.slow
+def test_ensemble_refinement_without_free_slots_is_an_error():
+    """jaxspark.ensemble does not grow the State: a refinement pass that runs out of free slots
+    is a RuntimeError naming the members, not a run that silently stops refining."""
+    import jaxspark
+
+    sc, h0 = _refined_scene(n_per_axis=5, every=1, criterion="region", h_max=1.5)
+    s0 = sc.initial_state()                      # no spare slots: the first split overflows
+    with pytest.raises(RuntimeError, match="free slots in members \\[0, 1\\]"):
+        jaxspark.ensemble.ensemble(sc, states=[s0, s0], n_steps=2, dt=1e-12)
