@@ -40,7 +40,7 @@ import numpy as np
 from .state import State
 
 __all__ = ["PER_PARTICLE", "n_free", "free_slots", "assign_slots", "fill", "release", "grow",
-           "needed_size"]
+           "needed_size", "next_id"]
 
 #: State fields whose leading axis is the particle slot.
 PER_PARTICLE = ("positions", "velocities", "species", "counts", "temperature",
@@ -87,9 +87,17 @@ def assign_slots(alive: jax.Array, request: jax.Array):
 def fill(state: State, slots: jax.Array, rows: State) -> State:
     """``state`` with the per-particle fields of ``rows`` (M particles) written at ``slots``
     (M,) and those slots made alive (rows.alive is ignored); sentinel slots (N) are dropped.
-    Differentiable with respect to the float fields of both."""
+    With ``state.lineage`` tracked the slots take rows.lineage, or new ids (no parent) where
+    rows carry none. Differentiable with respect to the float fields of both."""
     slots = jnp.asarray(slots, jnp.int32)
     out = {}
+    if state.lineage is not None:
+        # tracked identity: rows' own (id, parent) if given, else new ids with no parent
+        lin = rows.lineage
+        if lin is None:
+            ids = next_id(state) + jnp.arange(slots.shape[0], dtype=jnp.int32)
+            lin = jnp.stack([ids, jnp.full_like(ids, -1)], axis=-1)
+        out["lineage"] = state.lineage.at[slots].set(lin.astype(jnp.int32), mode="drop")
     for name in PER_PARTICLE:
         a = getattr(state, name)
         if name == "alive":
@@ -97,6 +105,11 @@ def fill(state: State, slots: jax.Array, rows: State) -> State:
         else:
             out[name] = a.at[slots].set(getattr(rows, name).astype(a.dtype), mode="drop")
     return state._replace(**out)
+
+
+def next_id(state: State) -> jax.Array:
+    """The smallest id above every id in ``state.lineage`` (int32; 0 if none is set)."""
+    return jnp.max(state.lineage[:, 0], initial=-1).astype(jnp.int32) + 1
 
 
 def release(state: State, mask: jax.Array) -> State:
@@ -138,4 +151,7 @@ def grow(state: State, factor: float = 2.0, min_free: int = 0) -> State:
         else:
             pad = jax.lax.stop_gradient(a[src])
         out[name] = jnp.concatenate([a, pad], axis=0)
+    if state.lineage is not None:
+        out["lineage"] = jnp.concatenate(
+            [state.lineage, jnp.full((extra, 2), -1, state.lineage.dtype)], axis=0)
     return state._replace(**out)

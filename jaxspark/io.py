@@ -418,6 +418,8 @@ class H5MDWriter:
             if fld == "alive":
                 arr = arr.astype(np.uint8)
             out[el] = arr
+        if host.lineage is not None:  # (id, parent id) per slot (jaxspark.refine.track_lineage)
+            out["lineage"] = np.asarray(host.lineage, dtype=np.int32)
         pos = out["position"]
         if pos.shape != (self.n_particles, self.dim):
             raise ValueError(
@@ -449,7 +451,7 @@ class H5MDWriter:
         arrays = self._state_arrays(state)
         for name, value in (extra or {}).items():
             if not isinstance(name, str) or not name or "/" in name or name in arrays \
-                    or name in ("box", "id"):
+                    or name in ("box", "id", "lineage"):
                 raise ValueError(f"extra: bad or reserved element name {name!r}")
             a = np.asarray(value)
             if a.ndim == 0 or a.shape[0] != self.n_particles:
@@ -745,6 +747,7 @@ class Trajectory:
             time=jnp.asarray(self.time[frame]),
             step=jnp.asarray(self.step[frame], dtype=jnp.int32),
             key=key,
+            lineage=jnp.asarray(p["lineage"][frame], dtype=jnp.int32) if "lineage" in p else None,
         )
 
 
@@ -992,7 +995,7 @@ def save_checkpoint(path: str | os.PathLike, state: State, extra: Any = None, *,
             f.attrs["meta"] = _str_attr(json.dumps(dict(meta or {}), sort_keys=True))
             sg = f.create_group("state")
             for name in State._fields:
-                if name != "key":
+                if name != "key" and getattr(state, name) is not None:
                     sg.create_dataset(name, data=np.asarray(jax.device_get(getattr(state, name))))
             _write_leaf(sg, "key", state.key)
             if extra is not None:
@@ -1029,6 +1032,8 @@ def load_checkpoint(path: str | os.PathLike, *, like_extra: Any = None) -> Check
         for name in State._fields:
             if name == "key":
                 fields[name] = _read_leaf(sg["key"])
+            elif name == "lineage" and name not in sg:
+                fields[name] = None
             else:
                 fields[name] = jnp.asarray(sg[name][()])
         state = State(**fields)

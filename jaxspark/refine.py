@@ -72,7 +72,7 @@ __all__ = ["Stencil", "STENCILS", "DEFAULT_STENCIL", "stencil_for", "daughters",
            "split", "merge", "merge_partners", "Region", "FieldStrength", "IonisationLength",
            "DensityGradient", "Refinement", "target_h", "refine_pass", "PassInfo",
            "check_start", "grown_state", "SPLIT_DENSITY_ERROR", "Local", "grad_ratio",
-           "needs_gradient"]
+           "needs_gradient", "track_lineage"]
 
 
 class Stencil(NamedTuple):
@@ -173,7 +173,8 @@ def split(state: State, mask, *, geometry: str, stencil: Optional[Stencil] = Non
     jaxspark.capacity.grow and split again). With concrete (not traced) inputs a parent whose
     daughters would leave ``domain`` ((lo, hi) per coordinate) or cross the axis (axisym) raises
     ValueError; traced, such parents are skipped. jit-able (geometry, stencil, domain static);
-    differentiable w.r.t. positions, counts, h, velocities, temperatures.
+    differentiable w.r.t. positions, counts, h, velocities, temperatures. With State.lineage
+    tracked (:func:`track_lineage`) every daughter gets a new id whose parent is the parent's id.
     """
     st = stencil_for(geometry) if stencil is None else stencil
     mask = jax.lax.stop_gradient(jnp.asarray(mask, bool)) & state.alive
@@ -220,7 +221,15 @@ def _split_jit(state: State, mask, st: Stencil):
     def rep(a):
         return jnp.repeat(a[p], k - 1, axis=0)
 
+    lineage = None
+    if state.lineage is not None:
+        # every daughter (the centre too) a new id; parent: the split particle's id
+        ids = capacity.next_id(state) + jnp.arange(m * k, dtype=jnp.int32).reshape(m, k)
+        par = jnp.broadcast_to(state.lineage[p, 0][:, None], (m, k))
+        lin = jnp.stack([ids, par], axis=-1)                               # (m, k, 2)
+        lineage = lin[:, 1:].reshape(m * (k - 1), 2)
     rows = State(
+        lineage=lineage,
         positions=x[:, 1:, :].reshape(m * (k - 1), -1),
         velocities=rep(state.velocities), species=rep(state.species),
         counts=c_outer.reshape(-1), temperature=rep(state.temperature),
@@ -234,7 +243,19 @@ def _split_jit(state: State, mask, st: Stencil):
         counts=new.counts.at[at].set(c_centre, mode="drop"),
         vib_energy=new.vib_energy.at[at].set(v_centre, mode="drop"),
         h=new.h.at[at].set(h_d, mode="drop"))
+    if state.lineage is not None:
+        new = new._replace(lineage=new.lineage.at[at].set(lin[:, 0], mode="drop"))
     return new, overflow
+
+
+def track_lineage(state: State) -> State:
+    """``state`` with particle identity tracked (State.lineage): live slot k gets id k, no
+    parent (-1); dead slots (-1, -1). Unchanged if it is tracked already."""
+    if state.lineage is not None:
+        return state
+    n = state.positions.shape[0]
+    ids = jnp.where(state.alive, jnp.arange(n, dtype=jnp.int32), -1)
+    return state._replace(lineage=jnp.stack([ids, jnp.full_like(ids, -1)], axis=-1))
 
 
 def merge(state: State, keep, drop, *, masses, kinetic=None, geometry: str = "3d",

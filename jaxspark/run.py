@@ -231,8 +231,9 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         scene.check_state(state)
     refinement = scene.solver.refinement
     if refinement is not None and int(state.step) == 0:
-        from .refine import check_start, grown_state
+        from .refine import check_start, grown_state, track_lineage
 
+        state = track_lineage(state)  # particle ids through splits / merges (H5MD "lineage")
         need = check_start(refinement, state, scene.geometry)
         if need > state.positions.shape[0]:  # room for what the Regions ask, before compiling
             state = grown_state(refinement, state, 1.25 * need / state.positions.shape[0])

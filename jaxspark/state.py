@@ -36,6 +36,10 @@ class State(NamedTuple):
     time             ()    s
     step             ()    int32
     key              PRNG key
+    lineage          (N, 2) int32 -- optional (None: not tracked): (id, parent id) of the particle
+                                     in each slot; a split gives every daughter a new id whose
+                                     parent is the split particle's id, a merge keeps the lower
+                                     slot's id; -1: none (initial particles, dead padding)
     """
 
     positions: Float[Array, "n d"]
@@ -50,6 +54,7 @@ class State(NamedTuple):
     time: Float[Array, ""]
     step: Int[Array, ""]
     key: Key[Array, ""] | UInt32[Array, " 2"]
+    lineage: Optional[Int[Array, "n 2"]] = None
 
     @property
     def n_particles(self) -> int:

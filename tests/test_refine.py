@@ -333,3 +333,43 @@ def test_ensemble_refinement_without_free_slots_is_an_error():
     s0 = sc.initial_state()                      # no spare slots: the first split overflows
     with pytest.raises(RuntimeError, match="free slots in members \\[0, 1\\]"):
         jaxspark.ensemble.ensemble(sc, states=[s0, s0], n_steps=2, dt=1e-12)
+
+
+def test_lineage_through_split_merge_and_h5md(tmp_path):
+    """State.lineage (id, parent id): a split gives each daughter a new unique id whose parent
+    is the split particle's id, a merge keeps the lower slot's id, capacity.grow pads with -1;
+    the H5MD writer records it per frame and read_h5md returns it."""
+    from jaxspark import io
+
+    st = refine.track_lineage(_random_state("2d", n=40, n_alive=10, seed=3))
+    lin0 = np.asarray(st.lineage)
+    assert lin0[:10, 0].tolist() == list(range(10)) and np.all(lin0[:, 1] == -1)
+    assert np.all(lin0[10:] == -1)
+    mask = jnp.arange(40) < 2                                  # split particles 0 and 1
+    s1, over = refine.split(st, mask, geometry="2d")
+    assert not bool(over)
+    lin = np.asarray(s1.lineage)
+    a = np.asarray(s1.alive)
+    ids = lin[a, 0]
+    assert len(set(ids.tolist())) == ids.size                  # unique among the living
+    for p in (0, 1):
+        kids = lin[a & (lin[:, 1] == p)]
+        assert kids.shape[0] == 7 and np.all(kids[:, 0] >= 10)
+    untouched = np.arange(2, 10)
+    assert np.array_equal(lin[untouched], lin0[untouched])
+    # merge two daughters of particle 0: the lower slot keeps its id, the other ends
+    d = np.nonzero(a & (lin[:, 1] == 0))[0]
+    keep, drop = int(d[0]), int(d[1])
+    s2 = refine.merge(s1, jnp.array([keep]), jnp.array([drop]), masses=MASSES, kinetic=KINETIC,
+                      geometry="2d")
+    assert int(s2.lineage[keep, 0]) == lin[keep, 0] and not bool(s2.alive[drop])
+    g = capacity.grow(s2, 1.5)
+    assert g.lineage.shape == (60, 2) and np.all(np.asarray(g.lineage)[40:] == -1)
+    path = str(tmp_path / "lin.h5")
+    with io.H5MDWriter(path, n_particles=40, geometry="2d", scene_toml='scene = "x"\n') as w:
+        w.append(st)
+        w.append(s2._replace(step=jnp.asarray(5, jnp.int32)))
+    tr = io.read_h5md(path)
+    assert tr.particles["lineage"].shape == (2, 40, 2)
+    assert np.array_equal(tr.particles["lineage"][1], np.asarray(s2.lineage))
+    assert np.array_equal(np.asarray(tr.state(1).lineage), np.asarray(s2.lineage))
