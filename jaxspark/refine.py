@@ -317,30 +317,38 @@ def _merge_jit(state, keep, drop, masses, kinetic, geometry, h_max):
     return out._replace(vib_energy=jnp.where(freed, 0.0, out.vib_energy))
 
 
-def merge_partners(state: State, idx, candidate, radius):
+def merge_partners(state: State, idx, candidate, radius, distance=None):
     """(keep (N,), drop (N,)) int32 for :func:`merge`: candidate particles (N,) bool paired with
     their nearest candidate neighbour on the pair list ``idx`` (2, P) (padding N) of the same
     species and count sign, closer than ``radius`` (N,) m, when the choice is mutual; keep is
-    the lower index. Sentinel N elsewhere. Integer output (no gradient)."""
+    the lower index. Sentinel N elsewhere. ``distance`` (P,) m: the pair distances when known
+    (e.g. PairGeometry.r of this configuration; computed from the positions otherwise).
+    Integer output (no gradient)."""
     return _partners_jit(state, jnp.asarray(idx), jnp.asarray(candidate, bool),
-                         jnp.asarray(radius))
+                         jnp.asarray(radius), distance)
 
 
 @jax.jit
-def _partners_jit(state, idx, candidate, radius):
+def _partners_jit(state, idx, candidate, radius, distance=None):
     n = state.positions.shape[0]
     idx = jnp.asarray(idx)
     i, j = idx[0], idx[1]
     ok_pair = (i < n) & (j < n)
     ii = jnp.where(ok_pair, i, 0)
     jj = jnp.where(ok_pair, j, 0)
-    cand = jax.lax.stop_gradient(candidate & state.alive)
-    pos = jax.lax.stop_gradient(state.positions)
-    d2 = jnp.sum((pos[ii] - pos[jj]) ** 2, axis=-1)
+    # one class per particle: species and count sign of a candidate, -1 for the others, so a
+    # pair is checked with two integer gathers
+    cand = jax.lax.stop_gradient(candidate & state.alive) & (state.counts != 0)
+    cls = jnp.where(cand, 2 * state.species + (state.counts > 0).astype(state.species.dtype), -1)
+    ci = cls[ii]
+    if distance is None:
+        pos = jax.lax.stop_gradient(state.positions)
+        d2 = jnp.sum((pos[ii] - pos[jj]) ** 2, axis=-1)
+    else:
+        d2 = jax.lax.stop_gradient(distance) ** 2
     rad = jax.lax.stop_gradient(radius)
-    good = (ok_pair & cand[ii] & cand[jj] & (state.species[ii] == state.species[jj])
-            & (jnp.sign(state.counts[ii]) == jnp.sign(state.counts[jj]))
-            & (state.counts[ii] != 0) & (d2 < rad[ii] ** 2) & (d2 < rad[jj] ** 2))
+    rad2 = jnp.where(cand, rad * rad, -1.0)
+    good = ok_pair & (ci >= 0) & (ci == cls[jj]) & (d2 < jnp.minimum(rad2[ii], rad2[jj]))
     big = jnp.asarray(jnp.inf, d2.dtype)
     key = jnp.where(good, d2, big)
     best = jax.ops.segment_min(key, ii, num_segments=n)
@@ -544,11 +552,12 @@ class PassInfo(NamedTuple):
 
 
 def refine_pass(ref: Refinement, state: State, loc: Local, idx, *, geometry: str, domain,
-                masses, kinetic, h_cap=None):
+                masses, kinetic, h_cap=None, distance=None):
     """One pass: merge candidates (h < merge_below h_t, mutual nearest same-species neighbours
     within merge_radius h on the pair list ``idx``), then split candidates (h > split_above h_t
     whose stencil fits the domain). Merged h is capped at min(h_max, h_cap) (h_cap: what the
-    neighbour list's cutoff covers). Returns (state, PassInfo). jit-able."""
+    neighbour list's cutoff covers); distance: the pair distances of ``idx`` when known (see
+    :func:`merge_partners`). Returns (state, PassInfo). jit-able."""
     st = stencil_for(geometry, ref.stencil)
     h_t = jax.lax.stop_gradient(target_h(ref, loc))
     h = jax.lax.stop_gradient(state.h)
@@ -557,7 +566,7 @@ def refine_pass(ref: Refinement, state: State, loc: Local, idx, *, geometry: str
         eligible = eligible & jnp.isin(state.species, jnp.asarray(ref.species))
     merge_c = eligible & (h < ref.merge_below * h_t)
     split_c = eligible & (h > ref.split_above * h_t)
-    keep, drop = merge_partners(state, idx, merge_c, ref.merge_radius * h)
+    keep, drop = merge_partners(state, idx, merge_c, ref.merge_radius * h, distance)
     new = merge(state, keep, drop, masses=masses, kinetic=kinetic, geometry=geometry,
                 h_max=ref.h_max if h_cap is None else min(ref.h_max, h_cap))
     split_c = split_c & new.alive

@@ -1000,7 +1000,8 @@ def _refine(scene, state, params, nbrs, env):
                            jnp.full((n,), scene.gas.number_density, st.positions.dtype))
         new, info = refine.refine_pass(ref, st, loc, idx, geometry=scene.geometry,
                                        domain=scene.domain, masses=scene.masses,
-                                       kinetic=kinetic, h_cap=h_cap)
+                                       kinetic=kinetic, h_cap=h_cap,
+                                       distance=None if env.pairs is None else env.pairs.r)
         return new, info.overflow, (info.n_split + info.n_merged) > 0
 
     def skip(st):

@@ -1,16 +1,20 @@
 """Gaussian drift-diffusion with and without refinement: error against particle number.
 
-    python scripts/refinement_convergence.py [--quick]
+    python scripts/refinement_convergence.py [--quick] [--series NAME ...]
     -> docs/figures/refinement.png, docs/benchmarks/refinement_convergence.json
+    (--series: run only those series and replace their rows in the existing JSON;
+    --plot-only: redraw the figure from the JSON)
 
 Scene gaussian-drift (2d, Morrow-Lowke 50 kV/cm mu and D, adaptive h). Uniform runs at several
-lattice sizes; refined runs start from the coarse lattices with a Region over the central
-+-1.5 sigma (h -> h0 / 2 there, particles split once; merging off: h_max = 1.5 h0). Error:
+lattice sizes; refined runs start from the coarse lattices with a Region where h -> h0 / 2
+(particles split once; h_max = 1.5 h0): "centre": the central +-1.5 sigma0 (fixed in space:
+the cloud drifts out of it); "path": |x| < 4.5 sigma0, -14.5 sigma0 < z < 4.5 sigma0, the
+cloud's path over the run (the 2 final sigmas where the error is measured stay inside). Error:
 the SPH density of counts at the particles within 2 sigma of the centroid against the analytic
 Gaussian n(x, t) = N / (2 pi s^2) exp(-|x - c|^2 / (2 s^2)), s^2 = sigma0^2 + 2 D t, relative
 rms, with the count-weighted SPH sum sum_j c_j W(|x_k - x_j|, h_j) ("density_error", plotted) and
-with the step's own estimate counts_k x N_k (model-particle density; "..._step_estimate"); x
-axis: live particles at the end. Each series with Solver.density "particle" (V_k = 1 / N_k) and
+with the step's own density of the run's Solver.density ("..._step_estimate"); x axis: live
+particles at the end. Each series with Solver.density "particle" (V_k = 1 / N_k) and
 "count_weighted" (V_k = |c_k| / sum_j |c_j| W_kj), uniform and refined.
 """
 
@@ -27,7 +31,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5):
+def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5, region=None):
     import jax.numpy as jnp
     import numpy as np
 
@@ -44,7 +48,9 @@ def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5):
     sigma0 = 5e-6
     if refined:
         w = region_sigmas * sigma0
-        ref = refine.Refinement(criteria=(refine.Region((-w, -w), (w, w), 0.5 * h0),),
+        lo, hi = ((-w, -w), (w, w)) if region is None else (
+            tuple(v * sigma0 for v in region[0]), tuple(v * sigma0 for v in region[1]))
+        ref = refine.Refinement(criteria=(refine.Region(lo, hi, 0.5 * h0),),
                                 h_min=0.1 * h0, h_max=1.5 * h0, every=10)
         sc = dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, refinement=ref))
     t = time.perf_counter()
@@ -71,21 +77,35 @@ def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5):
     n_sum = np.sum(c_[None] * 10 / (7 * np.pi) / h_[None] ** 2 * f, axis=1)
     err = float(np.sqrt(np.mean((n_sum - n_ref[m]) ** 2)) / n_ref.max())
     return {"n_per_axis": n_per_axis, "refined": refined, "density": sc.solver.density_form,
-            "region_sigmas": region_sigmas if refined else None, "n_alive": int(alive.sum()),
+            "region_sigmas": (region_sigmas if region is None else region) if refined else None, "n_alive": int(alive.sum()),
             "n_slots": int(len(alive)), "density_error": err,
             "density_error_step_estimate": err_step, "steps": int(res.n_steps),
             "wall_s": wall}
 
 
-SERIES = (("uniform", False, "particle", "uniform lattice", "o-"),
-          ("uniform", False, "count_weighted", "uniform, count-weighted V", "o--"),
-          ("refined", True, "particle", "refined centre, particle V", "s-"),
-          ("refined", True, "count_weighted", "refined centre, count-weighted V", "s--"))
+PATH_REGION = ((-4.5, -14.5), (4.5, 4.5))   # in sigma0
+
+#: (name, refined, Solver.density, region (None: centre), label, marker)
+SERIES = (("uniform", False, "particle", None, "uniform lattice", "o-"),
+          ("uniform_cw", False, "count_weighted", None, "uniform, count-weighted V", "o--"),
+          ("centre", True, "particle", None, "refined centre", "s-"),
+          ("centre_cw", True, "count_weighted", None, "refined centre, count-weighted V", "s--"),
+          ("path", True, "particle", PATH_REGION, "refined path", "D-"),
+          ("path_cw", True, "count_weighted", PATH_REGION, "refined path, count-weighted V", "D--"))
+
+
+def _series_of(row):
+    if "series" in row:
+        return row["series"]
+    base = "centre" if row["refined"] else "uniform"
+    return base + ("_cw" if row.get("density") == "count_weighted" else "")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--series", nargs="*", choices=[s[0] for s in SERIES])
+    ap.add_argument("--plot-only", action="store_true", help="redraw the figure from the JSON")
     args = ap.parse_args(argv)
     import jax
 
@@ -93,32 +113,48 @@ def main(argv=None):
     t_frac = 1.0
     uniform = (9, 13, 19) if args.quick else (9, 13, 19, 27)
     coarse = (9, 13) if args.quick else (9, 13, 19)
+    path_json = os.path.join(ROOT, "docs", "benchmarks", "refinement_convergence.json")
+    wanted = set(args.series) if args.series else {s[0] for s in SERIES}
+    if args.plot_only:
+        args.series, wanted = ["none"], set()
     rows = []
-    for _, refined, density, _, _ in SERIES:
-        for n in (coarse if refined else uniform):
-            if density == "count_weighted" and not refined and n > 19:
-                continue
-            rows.append(run_one(n, refined, t_frac, density=density))
+    if args.series and os.path.exists(path_json):
+        with open(path_json) as f:
+            rows = [dict(r, series=_series_of(r)) for r in json.load(f)["runs"]
+                    if _series_of(r) not in wanted]
+    for name, refined, density, region, _, _ in SERIES:
+        if name not in wanted:
+            continue
+        sizes = coarse if refined else uniform
+        if density == "count_weighted" and not refined:
+            sizes = sizes[:3]
+        if name.startswith("path"):
+            sizes = sizes[:2]
+        for n in sizes:
+            rows.append(dict(run_one(n, refined, t_frac, density=density, region=region),
+                             series=name))
             print(rows[-1], flush=True)
     out = {"scene": "gaussian-drift (2d)", "t_end_fraction_of_default": t_frac, "runs": rows,
            "note": "CPU on a shared 2-core machine; wall_s includes compilation. density: "
                    "Solver.density of the run (the volumes its diffusion uses)"}
-    with open(os.path.join(ROOT, "docs", "benchmarks", "refinement_convergence.json"), "w") as f:
+    with open(path_json, "w") as f:
         json.dump(out, f, indent=1)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.5, 4))
-    for _, flag, density, lab, mk in SERIES:
-        r = [x for x in rows if x["refined"] == flag and x["density"] == density]
-        if r:
-            ax.loglog([x["n_alive"] for x in r], [x["density_error"] for x in r], mk, label=lab)
-    ax.set_xlabel("live particles at t_end")
-    ax.set_ylabel("rms error of sum c W / peak (|x - c| < 2 s)")
-    ax.set_title("Gaussian drift-diffusion, 2d")
-    ax.legend(fontsize=8)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, key, what in ((axes[0], "density_error", "sum_j c_j W(x_k - x_j, h_j)"),
+                          (axes[1], "density_error_step_estimate", "the step's own density")):
+        for name, _, _, _, lab, mk in SERIES:
+            r = sorted((x for x in rows if x["series"] == name), key=lambda x: x["n_alive"])
+            if r:
+                ax.loglog([x["n_alive"] for x in r], [x[key] for x in r], mk, label=lab)
+        ax.set_xlabel("live particles at t_end")
+        ax.set_title(f"rms error / peak of {what}", fontsize=9)
+    axes[0].set_ylabel("Gaussian drift-diffusion (2d), |x - c| < 2 s")
+    axes[1].legend(fontsize=7)
     fig.tight_layout()
     path = os.path.join(ROOT, "docs", "figures", "refinement.png")
     fig.savefig(path, dpi=120)

@@ -95,6 +95,20 @@ def test_merge_conserves_per_species(geometry):
     keep, drop = refine.merge_partners(st, nb.idx, st.alive, jnp.full((80,), 0.08))
     n_pairs = int(np.sum(np.asarray(keep) < 80))
     assert n_pairs >= 5
+    # mutual nearest pairs from numpy: same species and sign, within the radius
+    x0, sp0 = np.asarray(st.positions), np.asarray(st.species)
+    dd = np.linalg.norm(x0[:, None] - x0[None], axis=-1)
+    dd[(sp0[:, None] != sp0[None]) | (dd >= 0.08) | np.eye(80, dtype=bool)] = np.inf
+    nearest = np.where(np.isfinite(dd.min(1)), dd.argmin(1), -1)
+    ref_keep = [a for a in range(80) if nearest[a] > a and nearest[nearest[a]] == a]
+    assert np.nonzero(np.asarray(keep) < 80)[0].tolist() == ref_keep
+    # given the pair distances (the step passes PairGeometry.r): the same pairs
+    ii, jj = np.asarray(nb.idx)
+    ok = (ii < 80) & (jj < 80)
+    r = np.where(ok, np.linalg.norm(x0[np.minimum(ii, 79)] - x0[np.minimum(jj, 79)], axis=-1), 0.0)
+    k2, d2 = refine.merge_partners(st, nb.idx, st.alive, jnp.full((80,), 0.08), jnp.asarray(r))
+    assert np.array_equal(np.asarray(k2), np.asarray(keep))
+    assert np.array_equal(np.asarray(d2), np.asarray(drop))
     # mutual pairs of one species: each index at most once
     k, d_ = np.asarray(keep), np.asarray(drop)
     used = np.concatenate([k[k < 80], d_[d_ < 80]])
