@@ -566,12 +566,24 @@ def refine_pass(ref: Refinement, state: State, loc: Local, idx, *, geometry: str
         eligible = eligible & jnp.isin(state.species, jnp.asarray(ref.species))
     merge_c = eligible & (h < ref.merge_below * h_t)
     split_c = eligible & (h > ref.split_above * h_t)
-    keep, drop = merge_partners(state, idx, merge_c, ref.merge_radius * h, distance)
+    n = state.positions.shape[0]
+    none = jnp.full((n,), n, jnp.int32)
+    # the pair search only when some particle is a merge candidate (a pass over the list)
+    keep, drop = jax.lax.cond(
+        jnp.any(merge_c),
+        lambda: merge_partners(state, idx, merge_c, ref.merge_radius * h, distance),
+        lambda: (none, none))
     new = merge(state, keep, drop, masses=masses, kinetic=kinetic, geometry=geometry,
                 h_max=ref.h_max if h_cap is None else min(ref.h_max, h_cap))
     split_c = split_c & new.alive
     n_free_before = capacity.n_free(new)
-    new, overflow = split(new, split_c, geometry=geometry, stencil=st, domain=domain)
+    if _concrete(split_c):
+        new, overflow = split(new, split_c, geometry=geometry, stencil=st, domain=domain)
+    else:  # traced (inside the step): skip the split's full-size fill when nothing splits
+        new, overflow = jax.lax.cond(
+            jnp.any(split_c),
+            lambda s: split(s, split_c, geometry=geometry, stencil=st, domain=domain),
+            lambda s: (s, jnp.asarray(False)), new)
     n_split = (n_free_before - capacity.n_free(new)) // (st.k - 1)
     return new, PassInfo(overflow, n_split.astype(jnp.int32),
                          jnp.sum(keep < state.positions.shape[0]).astype(jnp.int32))
