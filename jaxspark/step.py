@@ -90,8 +90,9 @@ class Env(NamedTuple):
 
     E (N, d) V/m total field (own + external, SPH-smoothed if asked); E_abs (N,);
     number_density (N,) model-particle density of the particle's own species N_k [m^-d_k];
-    volume (N,) V_k = 1/N_k (ones when the scene needs no SPH); densities (N, S) entity density
-    of every species at the particle [m^-3] (own column = counts_k / V_k); rate_dielectric (N,)
+    volume (N,) V_k = 1/N_k, or |c_k| / sum_j |c_j| W_kj with Solver.density "count_weighted"
+    (ones when the scene needs no SPH); densities (N, S) entity density of every species at the
+    particle [m^-3] (own column = counts_k / V_k); rate_dielectric (N,)
     sigma_k/eps0 (drift) + omega_p^2/max(nu, omega_p) (momentum) [1/s]; nbrs: neighbour list;
     field_overflow: the tree field's lists overflowed (bool; False for the direct sum);
     pairs: the SPH pair geometry of this configuration (:class:`jaxspark.sph_engine.PairGeometry`;

@@ -67,7 +67,8 @@ def main(argv=None):
         loc = refine.Local(st.positions, env.E_abs, dens, None,
                            jnp.full((n,), plain.gas.number_density))
         return refine.refine_pass(ref, st, loc, idx, geometry=plain.geometry, domain=plain.domain,
-                                  masses=plain.masses, kinetic=kinetic)
+                                  masses=plain.masses, kinetic=kinetic,
+                                  distance=env.pairs.r)   # as the step does
 
     fns = {"step": lambda: sp.step(state, params, nb),
            "pass": lambda: one_pass(state, env, nb.idx),
