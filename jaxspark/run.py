@@ -378,6 +378,9 @@ def rollout(scene: Scene, state: State, params, n_steps: int, nbrs=None, t_stop=
     fewer), returns (final state, observables). No host checks: allocate ``nbrs`` with
     ``make_step(scene).neighbors(state)`` beforehand (with room to spare) and check
     ``neighbors.overflowed`` afterwards if the scene uses neighbours. jit / vmap / grad-able.
+    Nor does it grow the State: with Solver.refinement or spawned products give it spare slots
+    beforehand (jaxspark.capacity.grow); a slot overflow is not reported here (a refinement
+    pass then splits only what fits; jaxspark.ensemble raises, jaxspark.simulate grows).
     """
     n_blocks, k = chunk_shape(scene, int(n_steps))
     carry = init_carry(scene, state)
