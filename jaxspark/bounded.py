@@ -77,22 +77,32 @@ def _stencil(scene: Scene, positions, h):
     return layout, widths, kname, st
 
 
-def _potential(scene: Scene, state: State):
-    """(layout, stencil, phi (n0, n1 + 1) V) of the state's charge and the electrodes."""
+def _potential(scene: Scene, state: State, voltage_scale=None):
+    """(layout, stencil, phi (n0, n1 + 1) V) of the state's charge and the electrodes (their
+    potentials times ``voltage_scale``, None: as the Boundary says)."""
+    import jax
+
     from .field import mesh
 
     pos = _inside(scene, state.positions)
     layout, widths, kname, st = _stencil(scene, pos, state.h)
     rho = mesh.deposit_values(pos, _charges(scene, state), None, layout, widths, kname, stencil=st)
-    return layout, st, mesh.solve_modes(rho / EPS0, 0.0, layout)
+    phi = mesh.solve_modes(rho / EPS0, 0.0, layout)
+    if voltage_scale is not None:
+        # linear in the wall potentials: add (s - 1) x the electrodes' own (charge-free) potential
+        with jax.ensure_compile_time_eval():
+            phi_el = mesh.solve_modes(jnp.zeros_like(rho), 0.0, layout)
+        phi = phi + (jnp.asarray(voltage_scale, phi.dtype) - 1.0) * phi_el
+    return layout, st, phi
 
 
-def self_field(scene: Scene, state: State):
+def self_field(scene: Scene, state: State, voltage_scale=None):
     """E (N, d) [V/m] at the particles: their own charge (if ``scene.space_charge``) and the
-    electrodes, through the mesh (see the module docstring). jit / grad go through."""
+    electrodes (potentials x ``voltage_scale``, the step's exp(params["log_external"])),
+    through the mesh (see the module docstring). jit / grad go through."""
     from .field import mesh
 
-    layout, st, phi = _potential(scene, state)
+    layout, st, phi = _potential(scene, state, voltage_scale)
     e0, e1 = mesh.mesh_field(phi, boundary=layout.boundary, mesh=layout.mesh)
     flat, w, wr, _, e0s, e1s, _, _ = st
     E0 = mesh.gather_weighted(e0.reshape(-1), flat, wr, e0s)
@@ -100,12 +110,13 @@ def self_field(scene: Scene, state: State):
     return jnp.stack([E0, E1], axis=1)
 
 
-def mesh_field(scene: Scene, state: State):
+def mesh_field(scene: Scene, state: State, voltage_scale=None):
     """(E0, E1) on the mesh points (n0 cells, n1 + 1 nodes) [V/m] and the point coordinates
-    (x0 (n0,), x1 (n1 + 1,)) m: what the particles' charge and the electrodes give there."""
+    (x0 (n0,), x1 (n1 + 1,)) m: what the particles' charge and the electrodes (potentials x
+    ``voltage_scale``) give there."""
     from .field import mesh
 
-    layout, _, phi = _potential(scene, state)
+    layout, _, phi = _potential(scene, state, voltage_scale)
     e0, e1 = mesh.mesh_field(phi, boundary=layout.boundary, mesh=layout.mesh)
     x0, x1 = mesh.mesh_coordinates(layout.boundary, layout.mesh)
     return (e0, e1), (jnp.asarray(x0), jnp.asarray(x1))

@@ -9,7 +9,10 @@
   shell-smoothed curve (:mod:`jaxspark.profiles`) as a line.
 - :func:`plot_run` (``jaxspark plot F.h5 --out DIR``): reads an H5MD file (or a
   :class:`jaxspark.io.Trajectory`) and writes fig3_particles.png, fig4_profiles.png and, when
-  the file has observables, observables.png. Returns the paths written.
+  the file has observables, observables.png; a bounded axisymmetric run (electrodes, e.g. the
+  streamer benchmark) gets rz_maps.png (:func:`plot_rz_maps`: n_e and |E| in the (r, z)
+  plane at several times) and front.png (:func:`plot_front`: max|E|, its z, the length)
+  instead of fig4. Returns the paths written.
 
 Object-oriented matplotlib (``matplotlib.figure.Figure``): no pyplot state, no display needed.
 Axes are in cm and the densities in cm^-3 (the paper's units); everything computed is SI.
@@ -32,6 +35,9 @@ __all__ = [
     "plot_particles",
     "plot_profiles",
     "plot_observables",
+    "plot_rz_maps",
+    "plot_front",
+    "rz_frames",
     "plot_run",
     "run_data",
 ]
@@ -342,7 +348,8 @@ def _positive_counts(d: dict) -> np.ndarray:
 
 def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
     """Write the figures of a run: ``source`` is an H5MD path or a jaxspark.io.Trajectory.
-    Returns the PNG paths written (fig3_particles.png, fig4_profiles.png, observables.png)."""
+    Returns the PNG paths written (fig3_particles.png, fig4_profiles.png, observables.png;
+    bounded axisymmetric runs: rz_maps.png and front.png instead of fig4_profiles.png)."""
     from . import io as jio
     from .profiles import tip_profiles
 
@@ -368,6 +375,11 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
     path = os.path.join(os.fspath(out_dir), "fig3_particles.png")
     fig.savefig(path)
     written.append(path)
+    if d["geometry"] == "axisym" and isinstance(resolved_scene(traj.scene_toml).get("boundary"), dict):
+        # bounded (electrodes): the (r, z) maps and the front instead of the free-space profiles
+        written.extend(_observables_png(traj, out_dir))
+        written.extend(_plot_bounded_run(traj, out_dir))
+        return written
     center = (0.0, z_tip) if d["geometry"] == "axisym" else tuple(np.zeros(d["positions"].shape[1]))
     prof = tip_profiles(d["positions"], _positive_counts(d), d["temperature"],
                         _field_strength(d), d["h"], alive=d["alive"], species=d["species"],
@@ -380,12 +392,230 @@ def plot_run(source, out_dir, *, frame: int = -1) -> list[str]:
     path = os.path.join(os.fspath(out_dir), "fig4_profiles.png")
     fig.savefig(path)
     written.append(path)
+    written.extend(_observables_png(traj, out_dir))
+    return written
+
+
+def _observables_png(traj, out_dir) -> list[str]:
+    """observables.png of the file's observables (the scene's story), if any."""
+    if not traj.observables:
+        return []
+    keys, titles = _story(traj)
+    fig = plot_observables(traj.observables, keys=keys, titles=titles,
+                           species_names=traj.species_names)
+    if fig is None:
+        return []
+    path = os.path.join(os.fspath(out_dir), "observables.png")
+    fig.savefig(path)
+    return [path]
+
+
+# --- bounded axisymmetric runs (the streamer benchmark): (r, z) maps and the front ------------
+
+#: frames drawn in the (r, z) maps of a bounded run (evenly spaced over the file)
+RZ_FRAMES = 4
+
+
+def _file_scene(traj):
+    """The run's scene rebuilt from the file (registered name + overrides), or None."""
+    import tomllib
+
+    try:
+        spec = tomllib.loads(traj.scene_toml or "")
+        from . import scenes
+
+        return scenes.get(spec["scene"], **spec.get("overrides", {}))
+    except Exception:  # noqa: BLE001 -- an unknown / changed scene: no mesh field, SPH |E| instead
+        return None
+
+
+def rz_frames(traj, frames=None, *, scene=None) -> list[dict]:
+    """Per frame of a bounded axisymmetric run (numpy, SI): time, positions, h, alive, the
+    electron amounts (negative carriers of a charge number -1 species named "e", else all
+    negative carriers) and |E|: the mesh field of ``scene`` (default: rebuilt from the file)
+    as (r nodes, z nodes, |E| (nr, nz)), or None without a scene (then :func:`plot_rz_maps`
+    interpolates the particles' |E|)."""
+    import jax
+
+    from .state import make_state
+
+    n = traj.n_frames
+    if frames is None:
+        frames = sorted(set(np.linspace(0, n - 1, min(RZ_FRAMES, n)).round().astype(int).tolist()))
+    scene = _file_scene(traj) if scene is None else scene
+    names = list(traj.species_names or [])
+    field_fn = None
+    if scene is not None and scene.boundary is not None:
+        from .bounded import mesh_field
+
+        def _mag(st):
+            (e0, e1), (x0, x1) = mesh_field(scene, st)
+            return jnp.sqrt(e0 * e0 + e1 * e1), x0, x1
+
+        import jax.numpy as jnp
+
+        field_fn = jax.jit(_mag)
+    out = []
+    for f in frames:
+        d = run_data(traj, int(f))
+        sp = d["species"]
+        e_sp = [i for i, nm in enumerate(names) if nm == "e"]
+        ne = (np.where(d["alive"] & np.isin(sp, e_sp), np.abs(d["counts"]), 0.0) if e_sp
+              else _negative_counts(d))
+        row = {"time": d["time"], "positions": d["positions"], "h": d["h"], "alive": d["alive"],
+               "electrons": ne, "field_mesh": None, "field_particles": None}
+        if field_fn is not None:
+            st = make_state(d["positions"], d["counts"], geometry="axisym",
+                            species=sp.astype(np.int32), h=d["h"])
+            st = st._replace(alive=jnp.asarray(d["alive"]))
+            mag, x0, x1 = field_fn(st)
+            row["field_mesh"] = (np.asarray(x0), np.asarray(x1), np.asarray(mag))
+        else:
+            row["field_particles"] = _field_strength(d)
+        out.append(row)
+    return out
+
+
+def plot_rz_maps(frames, *, domain, n_grid: int = 160, r_max: Optional[float] = None,
+                 overlay: bool = False, kernel: str = "cubic", title: Optional[str] = None,
+                 density_decades: float = 6.0):
+    """The benchmark paper's maps: electron density n_e (top row, log colour scale, m^-3) and
+    |E| (bottom row, MV/m) in the (r, z) plane at each frame of ``frames`` (see
+    :func:`rz_frames`), r mirrored to -r about the symmetry axis. n_e is the SPH reconstruction
+    of the electron rings on an n_grid-row grid (:func:`jaxspark.rz_maps.sph_density_map`);
+    |E| the mesh field when the frame has it, else the kernel-weighted mean of the particles'
+    |E|. domain ((0, R), (z0, z1)) m; r_max: the radius shown (default R / 3); overlay: the
+    electron particles as dots. Axes in mm, times in ns. Returns the figure."""
+    from matplotlib.colors import LogNorm
+
+    from .rz_maps import grid_centres, shepard_map, sph_density_map
+
+    (_, R), (z0, z1) = domain
+    r_show = float(R) / 3.0 if r_max is None else float(r_max)
+    nz = int(n_grid)
+    nr = max(8, int(round(nz * r_show / (z1 - z0))))
+    rg = grid_centres(0.0, r_show, nr)
+    zg = grid_centres(z0, z1, nz)
+    mm = 1e3
+    k = len(frames)
+    fig = _figure((2.3 * k + 1.2, 8.0))
+    axes = np.asarray(fig.subplots(2, k, sharex=True, sharey=True, squeeze=False))
+    maps_n, maps_e = [], []
+    for fr in frames:
+        maps_n.append(sph_density_map(rg, zg, fr["positions"], fr["electrons"], fr["h"],
+                                      kernel=kernel, mask=fr["alive"]))
+        if fr.get("field_mesh") is not None:
+            x0, x1, mag = fr["field_mesh"]
+            maps_e.append((np.asarray(x0), np.asarray(x1), np.asarray(mag)))
+        else:
+            mag = shepard_map(rg, zg, fr["positions"], fr["field_particles"], fr["h"],
+                              kernel=kernel, mask=fr["alive"])
+            maps_e.append((rg, zg, mag))
+    top = max(float(np.nanmax(m)) for m in maps_n) if maps_n else 1.0
+    top = top if top > 0 else 1.0
+    norm_n = LogNorm(vmin=top * 10.0 ** (-density_decades), vmax=top)
+    e_max = max(float(np.nanmax(m[2])) for m in maps_e) * 1e-6 if maps_e else 1.0
+
+    def mirrored(r, m):
+        return np.concatenate([-r[::-1], r]), np.concatenate([m[::-1], m], axis=0)
+
+    im_n = im_e = None
+    for i, fr in enumerate(frames):
+        rr, nn = mirrored(rg, maps_n[i])
+        a = axes[0, i]
+        im_n = a.pcolormesh(rr * mm, zg * mm, np.maximum(nn, norm_n.vmin).T, norm=norm_n,
+                            cmap="viridis", shading="nearest")
+        if overlay:
+            sel = fr["alive"] & (fr["electrons"] > 0) & (fr["positions"][:, 0] <= r_show)
+            p = fr["positions"][sel]
+            a.plot(np.concatenate([p[:, 0], -p[:, 0]]) * mm, np.concatenate([p[:, 1], p[:, 1]]) * mm,
+                   ",", color="w", alpha=0.5)
+        a.set_title(f"t = {fr['time'] * 1e9:.2f} ns", fontsize=9)
+        r_e, z_e, m_e = maps_e[i]
+        keep = r_e <= r_show * (1 + 1e-9) + (r_e[1] - r_e[0] if r_e.size > 1 else 0.0)
+        rr, ee = mirrored(r_e[keep], m_e[keep])
+        im_e = axes[1, i].pcolormesh(rr * mm, z_e * mm, ee.T * 1e-6, vmin=0.0, vmax=e_max,
+                                     cmap="inferno", shading="nearest")
+        axes[1, i].set_xlabel("r (mm)")
+        for a in axes[:, i]:
+            a.set_xlim(-r_show * mm, r_show * mm)
+            a.set_ylim(z0 * mm, z1 * mm)
+            a.set_aspect("equal")
+    axes[0, 0].set_ylabel("z (mm)")
+    axes[1, 0].set_ylabel("z (mm)")
+    if im_n is not None:
+        fig.colorbar(im_n, ax=list(axes[0]), label="electron density n$_e$ (m$^{-3}$)", shrink=0.8)
+        fig.colorbar(im_e, ax=list(axes[1]), label="|E| (MV/m)", shrink=0.8)
+    src = ("mesh field" if frames and frames[0].get("field_mesh") is not None
+           else "particles' |E|, SPH-weighted")
+    fig.text(0.005, 0.005, f"n$_e$: SPH reconstruction of the electron particles (ring kernel, "
+             f"mirrored at the axis); |E|: {src}; r mirrored to -r", fontsize=6, color="0.35")
+    if title:
+        import textwrap
+
+        fig.suptitle(textwrap.fill(title, 40 + 25 * k), fontsize=9)
+    return fig
+
+
+def plot_front(observables, *, gap: Optional[float] = None, title: Optional[str] = None):
+    """max|E| (MV/m) and its z (mm) against t (ns), and (when ``gap`` [m] is given) the
+    streamer length L = gap - z(max|E|) with the front velocity dL/dt (10^5 m/s, centred
+    differences) -- the benchmark's diagnostics. ``observables``: {name: TimeSeries or (t, v)}
+    with max_field and max_field_z. Returns the figure, or None without them."""
+    def series(name):
+        ts = observables.get(name)
+        if ts is None:
+            return None
+        t, v = (ts.time, ts.value) if hasattr(ts, "time") else ts
+        return np.asarray(t, float), np.asarray(v, float)
+
+    mf, mz = series("max_field"), series("max_field_z")
+    if mf is None or mz is None:
+        return None
+    panels = 3 if gap is not None else 2
+    fig = _figure((4.0 * panels, 3.2))
+    axes = fig.subplots(1, panels)
+    axes[0].plot(mf[0] * 1e9, mf[1] * 1e-6, "-", lw=1.2)
+    axes[0].set_xlabel("t (ns)")
+    axes[0].set_ylabel("max |E| (MV/m)")
+    axes[0].set_title("maximum field", fontsize=9)
+    axes[1].plot(mz[0] * 1e9, mz[1] * 1e3, "-", lw=1.2)
+    axes[1].set_xlabel("t (ns)")
+    axes[1].set_ylabel("z of max |E| (mm)")
+    axes[1].set_title("position of the maximum field", fontsize=9)
+    if gap is not None:
+        t, L = mz[0], float(gap) - mz[1]
+        ax = axes[2]
+        ax.plot(t * 1e9, L * 1e3, "-", lw=1.2, color="tab:green")
+        ax.set_xlabel("t (ns)")
+        ax.set_ylabel("streamer length L (mm)", color="tab:green")
+        if t.size >= 3:
+            v = np.gradient(L, t)
+            tw = ax.twinx()
+            tw.plot(t * 1e9, v * 1e-5, ":", lw=1.0, color="tab:purple")
+            tw.set_ylabel("dL/dt (10$^5$ m/s)", color="tab:purple")
+        ax.set_title("length = gap - z(max |E|)", fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return fig
+
+
+def _plot_bounded_run(traj, out_dir) -> list[str]:
+    """rz_maps.png (n_e and |E| at up to RZ_FRAMES times) and front.png (max|E|, its z, L)."""
+    res = resolved_scene(traj.scene_toml)
+    box = res["boundary"].get("box") or res.get("domain")
+    domain = ((float(box[0][0]), float(box[0][1])), (float(box[1][0]), float(box[1][1])))
+    desc = str(res.get("description") or res.get("name") or "bounded axisymmetric run")
+    written = []
+    frames = rz_frames(traj)
+    fig = plot_rz_maps(frames, domain=domain, title=desc)
+    path = os.path.join(os.fspath(out_dir), "rz_maps.png")
+    fig.savefig(path)
+    written.append(path)
     if traj.observables:
-        keys, titles = _story(traj)
-        fig = plot_observables(traj.observables, keys=keys, titles=titles,
-                               species_names=traj.species_names)
+        fig = plot_front(traj.observables, gap=domain[1][1] - domain[1][0], title=desc)
         if fig is not None:
-            path = os.path.join(os.fspath(out_dir), "observables.png")
+            path = os.path.join(os.fspath(out_dir), "front.png")
             fig.savefig(path)
             written.append(path)
     return written

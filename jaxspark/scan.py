@@ -130,9 +130,10 @@ def reset_block(carry: dict) -> dict:
     return out
 
 
-def observe(scene: Scene, state: State, info: StepInfo, carry: dict) -> dict:
+def observe(scene: Scene, state: State, info: StepInfo, carry: dict, params=None) -> dict:
     """One observation row after a block (powers = block sums / block time; names and units:
-    ``jaxspark.run.OBSERVABLE_UNITS``)."""
+    ``jaxspark.run.OBSERVABLE_UNITS``). A scene observer with ``uses_params = True`` is called
+    as ob(scene, state, params)."""
     stored = dg.stored_energy(scene, state)
     bt = carry["block_time"]
     safe = jnp.where(bt > 0, bt, 1.0)
@@ -162,7 +163,8 @@ def observe(scene: Scene, state: State, info: StepInfo, carry: dict) -> dict:
         obs["electrode_charge"] = carry["electrode_charge"]
         obs["electrode_current"] = rate(carry["block_electrode_charge"])
     for ob in scene.observers:
-        obs[ob.name] = ob(scene, state)
+        obs[ob.name] = (ob(scene, state, params) if getattr(ob, "uses_params", False)
+                        else ob(scene, state))
     for k in dg.LEDGER_TERMS:
         obs["ledger_" + k] = carry[k]
     obs["ledger_residual"] = dg.ledger_residual(carry["stored0"], stored, carry)
@@ -298,8 +300,8 @@ def scan_steps(scene: Scene, state: State, params, nbrs, carry: dict, t_stop, *,
             new, info, cy = _guard(st, new, info, cy, step_stop, guard)
         return (new, nb2, accumulate(cy, info)), info
 
-    def row(st, info, cy):
-        full = observe(scene, st, info, cy)
+    def row(params, st, info, cy):
+        full = observe(scene, st, info, cy, params)
         obs = full if names is None else {name: full[name] for name in names}
         for name, fn in extra.items():
             obs[name] = jnp.asarray(fn(scene, st))
@@ -323,7 +325,7 @@ def scan_steps(scene: Scene, state: State, params, nbrs, carry: dict, t_stop, *,
             ran = infos.dt > 0
             idx = jnp.where(jnp.any(ran), k - 1 - jnp.argmax(ran[::-1]), k - 1)
             last = last._replace(dt=infos.dt[idx], limiter=infos.limiter[idx])
-        return (st, nb, cy), row(st, last, cy)
+        return (st, nb, cy), row(params, st, last, cy)
 
     def block(c, x):
         return block_p(params, c, x)

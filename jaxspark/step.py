@@ -283,7 +283,8 @@ def _self_field(scene: Scene, state: State, params):
     if method == "mesh":
         from .bounded import self_field
 
-        return self_field(scene, state), jnp.asarray(False)
+        # log_external scales the applied field: in a bounded scene, the electrode potentials
+        return self_field(scene, state, jnp.exp(params["log_external"])), jnp.asarray(False)
     kw = self_field_arguments(scene, state)
     if method == "tree":
         from .field.tree import tree_electric_field

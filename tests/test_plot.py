@@ -265,3 +265,99 @@ def test_summary_of_a_1d_slab_run(tmp_path):
     s = units.ELEMENTARY_CHARGE * counts
     e = np.array([-1e6 + (s[:k].sum() - s[k + 1:].sum()) / (2 * units.EPS0) for k in range(6)])
     np.testing.assert_allclose(out["particle_power_W_m2"], np.sum(s * 1e5 * e), rtol=1e-9)
+
+
+def _ring_lattice(spacing, fine_radius, levels):
+    """Ring particles of the streamer scene's band lattice: centres (N, 2), h (N,), and the exact
+    ring volumes pi (r_hi^2 - r_lo^2) (z_hi - z_lo) of their cells."""
+    from jaxspark.scenes.streamer_benchmark import band_lattice
+
+    c = band_lattice(1.25e-2, 1.25e-2, spacing, fine_radius, levels)
+    r_lo, r_hi, z_lo, z_hi = c.T
+    pos = np.stack([0.5 * (r_lo + r_hi), 0.5 * (z_lo + z_hi)], 1)
+    vol = np.pi * (r_hi**2 - r_lo**2) * (z_hi - z_lo)
+    return pos, 1.3 * np.maximum(r_hi - r_lo, z_hi - z_lo), vol, c
+
+
+def test_rz_density_map_reproduces_analytic_densities():
+    """The SPH (r, z) map of ring particles against the density they sample: a uniform density
+    on a uniform lattice exactly (axis rows included: the mirror rings), across the lattice's
+    spacing doublings within 7 % (normalised; the bare scatter sum is off by ~16 % there); the
+    Gaussian seed n0 exp(-(r^2 + (z - z0)^2) / w^2) (counts = 3 x 3 Gauss cell integrals)
+    converging at second order in the spacing (27 % -> 8 % of the peak from 0.2 to 0.1 mm)."""
+    from jaxspark.rz_maps import grid_centres, sph_density_map
+    from jaxspark.scenes.streamer_benchmark import StreamerSeed
+
+    rg, zg = grid_centres(0.0, 1.5e-3, 15), grid_centres(8e-3, 1.15e-2, 35)
+    pos, h, vol, _ = _ring_lattice(2e-4, 1.25e-2, 1)
+    n = sph_density_map(rg, zg, pos, 1e18 * vol, h)
+    np.testing.assert_allclose(n, 1e18, rtol=1e-3)
+    pos, h, vol, _ = _ring_lattice(2e-4, 1e-3, 3)
+    n = sph_density_map(rg, zg, pos, 1e18 * vol, h)
+    assert np.abs(n / 1e18 - 1).max() < 0.07
+    bare = sph_density_map(rg, zg, pos, 1e18 * vol, h, normalize=False)
+    assert np.abs(bare / 1e18 - 1).max() > 0.1  # the normalisation is what removes it
+    R, Z = np.meshgrid(rg, zg, indexing="ij")
+    errs = []
+    for sp in (2e-4, 1e-4):
+        seed = StreamerSeed(background=0.0, spacing=sp, fine_radius=1e-3, levels=3)
+        pos, h, vol, cells = _ring_lattice(sp, 1e-3, 3)
+
+        class _Box:
+            domain = ((0.0, 1.25e-2), (0.0, 1.25e-2))
+
+        st = seed(_Box(), jax.random.PRNGKey(0))
+        k = len(cells)
+        ions = np.asarray(st.counts)[k:2 * k]
+        got = sph_density_map(rg, zg, pos, ions, h)
+        errs.append(np.abs(got - seed.ion_density(R, Z)).max() / 5e18)
+    assert errs[1] < 0.1 and errs[0] / errs[1] > 3.0, errs
+    with pytest.raises(ValueError, match="r_grid"):
+        sph_density_map(-rg, zg, pos, ions, h)
+
+
+def test_plot_run_of_a_bounded_streamer_file(tmp_path):
+    """A streamer-benchmark file (two frames and the front observables) gets the (r, z) maps
+    and the front chart beside the generic figures; the maps' |E| is the rebuilt scene's mesh
+    field (the applied 1.5 MV/m far from the seed)."""
+    import jaxspark.scenes as scenes
+    from jaxspark import io as jio
+    from jaxspark.io import H5MDWriter
+    from jaxspark.toml_scene import dump_toml
+
+    kw = dict(spacing=1e-3, levels=1, fine_radius=1.25e-2, mesh=16)
+    scene = scenes.get("streamer-benchmark", **kw)
+    state = scene.initial_state()
+    n = state.positions.shape[0]
+    toml = dump_toml({"scene": "streamer-benchmark", "overrides": kw, "resolved": scene.to_dict()})
+    path = str(tmp_path / "s.h5")
+    with H5MDWriter(path, n_particles=n, geometry="axisym", species_names=scene.species_names,
+                    charge_numbers=scene.charge_numbers, scene_toml=toml, domain=scene.domain) as w:
+        w.append(state)
+        w.append(state._replace(time=jnp.asarray(1e-9), step=jnp.asarray(5, jnp.int32)))
+        w.append_observable_series({"max_field": [3.0e6, 3.1e6, 3.3e6],
+                                    "max_field_z": [9.0e-3, 8.9e-3, 8.7e-3]},
+                                   step=[1, 2, 3], time=[0.1e-9, 0.5e-9, 1e-9])
+    written = plot.plot_run(path, tmp_path / "figs")
+    names = {os.path.basename(p) for p in written}
+    assert {"fig3_particles.png", "observables.png", "rz_maps.png", "front.png"} == names
+    for p in written:
+        assert os.path.getsize(p) > 10_000
+    frames = plot.rz_frames(jio.read_h5md(path))
+    assert [f["time"] for f in frames] == [0.0, 1e-9]
+    r_nodes, z_nodes, mag = frames[0]["field_mesh"]
+    assert mag.shape == (r_nodes.size, z_nodes.size) == (16, 17)
+    # far from the seed (outer radii) the field is the applied V / L = 1.5 MV/m
+    np.testing.assert_allclose(mag[-3:], 1.5e6, rtol=0.01)
+    assert mag.max() > 2e6  # the seed's field adds to it below the seed
+    ne = frames[0]["electrons"]
+    sp = np.asarray(state.species)
+    np.testing.assert_allclose(ne[sp == 0], np.asarray(state.counts)[sp == 0])
+    assert np.all(ne[sp != 0] == 0)
+    fig = plot.plot_rz_maps(frames, domain=scene.domain, n_grid=24, overlay=True, title="t")
+    assert fig.axes[0].get_xlim() == pytest.approx((-1.25 / 3 * 10, 1.25 / 3 * 10))  # mm, mirrored
+    assert "n$_e$" in fig.axes[-2].get_ylabel() and "MV/m" in fig.axes[-1].get_ylabel()
+    front = plot.plot_front({"max_field": ([1e-9, 2e-9], [3e6, 4e6]),
+                             "max_field_z": ([1e-9, 2e-9], [9e-3, 8e-3])}, gap=1.25e-2)
+    assert front.axes[0].get_ylabel() == "max |E| (MV/m)"
+    assert front.axes[2].lines[0].get_ydata() == pytest.approx([3.5, 4.5])  # L in mm

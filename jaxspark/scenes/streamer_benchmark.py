@@ -137,12 +137,12 @@ class StreamerSeed:
                           h=np.concatenate([h, h, h]), key=key)
 
 
-def max_field_on_mesh(scene, state):
-    """(max |E| V/m, its z m): the mesh field's largest magnitude, z refined by a parabola
-    through the node and its two z neighbours."""
+def max_field_on_mesh(scene, state, voltage_scale=None):
+    """(max |E| V/m, its z m): the mesh field's largest magnitude (electrode potentials x
+    ``voltage_scale``), z refined by a parabola through the node and its two z neighbours."""
     from ..bounded import mesh_field
 
-    (e0, e1), (_, x1) = mesh_field(scene, state)
+    (e0, e1), (_, x1) = mesh_field(scene, state, voltage_scale)
     mag = jnp.sqrt(e0 * e0 + e1 * e1)
     k = jnp.argmax(mag)
     i, j = jnp.unravel_index(k, mag.shape)
@@ -159,14 +159,18 @@ def max_field_on_mesh(scene, state):
 @dataclass(frozen=True)
 class MaxField:
     """Observable: quantity "value" -> max|E| on the mesh [V/m]; "z" -> its z [m]; "length" ->
-    L - z(max|E|) [m] (the streamer length, L the gap)."""
+    L - z(max|E|) [m] (the streamer length, L the gap). With params, the electrode potentials
+    are scaled by exp(params["log_external"]) as in the step."""
 
     quantity: str = "value"
     name: str = "max_field"
     unit: str = "V/m"
+    #: the step scales the electrode potentials by exp(params["log_external"]): so does this
+    uses_params = True
 
-    def __call__(self, scene, state):
-        val, z = max_field_on_mesh(scene, state)
+    def __call__(self, scene, state, params=None):
+        scale = None if params is None else jnp.exp(params["log_external"])
+        val, z = max_field_on_mesh(scene, state, scale)
         if self.quantity == "value":
             return val
         if self.quantity == "z":
