@@ -80,8 +80,6 @@ def _stencil(scene: Scene, positions, h):
 def _potential(scene: Scene, state: State, voltage_scale=None):
     """(layout, stencil, phi (n0, n1 + 1) V) of the state's charge and the electrodes (their
     potentials times ``voltage_scale``, None: as the Boundary says)."""
-    import jax
-
     from .field import mesh
 
     pos = _inside(scene, state.positions)
@@ -90,8 +88,7 @@ def _potential(scene: Scene, state: State, voltage_scale=None):
     phi = mesh.solve_modes(rho / EPS0, 0.0, layout)
     if voltage_scale is not None:
         # linear in the wall potentials: add (s - 1) x the electrodes' own (charge-free) potential
-        with jax.ensure_compile_time_eval():
-            phi_el = mesh.solve_modes(jnp.zeros_like(rho), 0.0, layout)
+        phi_el = mesh.solve_modes(jnp.zeros_like(rho), 0.0, layout)
         phi = phi + (jnp.asarray(voltage_scale, phi.dtype) - 1.0) * phi_el
     return layout, st, phi
 

@@ -195,3 +195,46 @@ def test_case_three_photoionisation_pairs():
         ref += a * np.sum(I * g)
     ref *= scale * dt
     assert abs(made_e - ref) < 0.1 * ref
+
+
+def test_toml_scene_file_builds_the_registered_scene():
+    """examples/streamer_case1.toml (through the CLI's reader) is the registered scene with its
+    defaults; the reader refuses an unknown override key."""
+    import os
+
+    from jaxspark.cli import build_scene
+    from jaxspark.toml_scene import loads_scene_toml, read_scene_toml
+
+    path = os.path.join(os.path.dirname(__file__), "..", "examples", "streamer_case1.toml")
+    defaults = dict(jaxspark.scenes.defaults("streamer-benchmark"))
+    spec = read_scene_toml(path, known_scenes=jaxspark.scenes.names(), defaults=defaults)
+    assert spec["run"]["t_end"] == pytest.approx(16e-9)
+    assert set(spec["overrides"]) == set(defaults)  # every knob written out
+    got = build_scene(spec)
+    want = jaxspark.scenes.get("streamer-benchmark")
+    assert got == want and got.to_dict() == want.to_dict()
+    with pytest.raises(ConfigError, match="spacng"):
+        loads_scene_toml('scene = "streamer-benchmark"\n[overrides]\nspacng = 1e-4\n',
+                         defaults=defaults)
+
+
+def test_log_external_scales_the_electrode_voltage():
+    """params["log_external"] = ln s in the bounded scene is the scene at s x the voltage: the
+    step's field at the particles and the max_field observer agree with those of a scene built
+    at 1.2 x 18.75 kV (the wall potentials enter the mesh solve linearly); without params the
+    observer uses the scene's own voltage."""
+    from jaxspark.bounded import self_field
+    from jaxspark.scenes.streamer_benchmark import MaxField
+    from jaxspark.step import _self_field
+
+    kw = dict(spacing=1e-3, levels=1, fine_radius=1.25e-2, mesh=16)
+    sc = jaxspark.scenes.get("streamer-benchmark", **kw)
+    hi = jaxspark.scenes.get("streamer-benchmark", voltage=1.2 * 18.75e3, **kw)
+    st = sc.initial_state()
+    p = dict(sc.default_params(), log_external=jax.numpy.asarray(math.log(1.2)))
+    ob = MaxField("value")
+    got_E, got_max, nominal = jax.jit(lambda s: (_self_field(sc, s, p)[0], ob(sc, s, p), ob(sc, s)))(st)
+    want_E, want_max = jax.jit(lambda s: (self_field(hi, s), ob(hi, s)))(st)
+    np.testing.assert_allclose(np.asarray(got_E), np.asarray(want_E), rtol=1e-10, atol=1e-6)
+    np.testing.assert_allclose(float(got_max), float(want_max), rtol=1e-12)
+    assert float(nominal) < float(want_max) - 2e5  # 0.3 MV/m more background at 1.2 x V
