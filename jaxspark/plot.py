@@ -38,6 +38,7 @@ __all__ = [
     "plot_rz_maps",
     "plot_front",
     "rz_frames",
+    "state_frame",
     "plot_run",
     "run_data",
 ]
@@ -474,6 +475,24 @@ def rz_frames(traj, frames=None, *, scene=None) -> list[dict]:
             row["field_particles"] = _field_strength(d)
         out.append(row)
     return out
+
+
+def state_frame(scene, state, *, electron_species: int = 0) -> dict:
+    """One frame for :func:`plot_rz_maps` from a live State of a bounded axisymmetric scene
+    (numpy, SI): the electron amounts of species ``electron_species`` and the scene's mesh |E|."""
+    import jax
+    import jax.numpy as jnp
+
+    from .bounded import mesh_field
+
+    (e0, e1), (x0, x1) = jax.jit(lambda s: mesh_field(scene, s))(state)
+    sp = np.asarray(state.species)
+    alive = np.asarray(state.alive, bool)
+    return {"time": float(state.time), "positions": np.asarray(state.positions, float),
+            "h": np.asarray(state.h, float), "alive": alive,
+            "electrons": np.where(alive & (sp == electron_species), np.abs(np.asarray(state.counts)), 0.0),
+            "field_mesh": (np.asarray(x0), np.asarray(x1), np.asarray(jnp.sqrt(e0 * e0 + e1 * e1))),
+            "field_particles": None}
 
 
 def plot_rz_maps(frames, *, domain, n_grid: int = 160, r_max: Optional[float] = None,

@@ -28,7 +28,10 @@ pytest.importorskip("ipykernel")
 ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 NOTEBOOKS = ("01_leader_tip", "02_fields_and_kernels", "03_chemistry", "04_calibration",
-             "05_ensembles", "06_speed_vs_accuracy")
+             "05_ensembles", "06_speed_vs_accuracy", "07_streamer")
+#: notebooks whose small-size run is in the slow set (several compiled rollouts of a 2-D
+#: bounded scene: minutes on the shared 2 cores)
+SLOW_NOTEBOOKS = ("07_streamer",)
 KERNEL = "jaxspark-test-python"
 CELL_TIMEOUT_S = 900  # a hang, not a budget: the budget (< 60 s each on 2 idle cores) is measured
 
@@ -88,7 +91,8 @@ def test_ipynb_in_sync_with_its_py_source_and_without_outputs(name):
     nbformat.validate(stored)
 
 
-@pytest.mark.parametrize("name", NOTEBOOKS)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_NOTEBOOKS
+                                  else n for n in NOTEBOOKS])
 def test_notebook_runs_at_small_size(name, kernel_env):
     """Every cell runs without error and the notebook shows at least one figure."""
     nb = execute(NB_DIR / f"{name}.ipynb", NB_DIR)
