@@ -201,5 +201,20 @@ fig.tight_layout(); plt.show()
 assert abs(g0 - g_fd) < 0.05 * abs(g_fd)
 
 # %% [markdown]
-# The full-size version of (b) — the default resolution and a few-ns window —
-# is `scripts/streamer_calibration.py` (writes docs/benchmarks/streamer_calibration.json).
+# ## What this shows, and what it does not
+#
+# At the small size (1 mm lattice, 0.2 ns; measured on the shared 2-core machine): the
+# window shows the initial state, not a streamer — max|E| stays at the smeared seed's
+# 2.13 MV/m, z(max|E|) moves by less than a micrometre (the ensemble's dL/dt of about -2 m/s
+# is that drift, not a front), and L(t) depends on the multiplier only at the 1e-12 m level.
+# What it does show: eight voltages run as one vmapped program, with the peak field and the
+# ionisation growth of n_e rising monotonically with the background field; the fit recovers
+# the planted 1.15 to ~1e-11 in 6 L-BFGS iterations, the information coming from the peak
+# electron density; the forward-mode loss gradient agrees with central differences to ~3e-6
+# and dL/dtheta to ~6e-4 (of a 4e-12 m derivative: finite-difference round-off).
+#
+# The full-size version of (b) — the default resolution (0.2 mm head spacing, 2202
+# particles) and a 3 ns window, in which the ionisation front has formed below the seed —
+# is `scripts/streamer_calibration.py` (writes docs/benchmarks/streamer_calibration.json);
+# the velocity chart of (a) needs windows of several ns, in which the front moves by
+# millimetres (the benchmark: about 0.5 mm/ns at 10 ns).
