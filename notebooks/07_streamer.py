@@ -217,4 +217,4 @@ assert abs(g0 - g_fd) < 0.05 * abs(g_fd)
 # particles) and a 3 ns window, in which the ionisation front has formed below the seed —
 # is `scripts/streamer_calibration.py` (writes docs/benchmarks/streamer_calibration.json);
 # the velocity chart of (a) needs windows of several ns, in which the front moves by
-# millimetres (the benchmark: about 0.5 mm/ns at 10 ns).
+# millimetres.
