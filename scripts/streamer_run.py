@@ -66,15 +66,20 @@ def main(argv=None) -> dict:
     for chunk in jaxspark.run.iterate(scene, t_end=t_end, chunk_steps=args.chunk_steps, state=state):
         o = {k: np.asarray(v) for k, v in chunk.observables.items()}
         now = time.perf_counter()
-        steps = int(o["step"][-1]) - (int(rows[-1]["step"]) if rows else 0)
+        st = chunk.state
+        step = int(np.asarray(st.step))
+        steps = step - (int(rows[-1]["step"]) if rows else 0)
+        has = o["time"].size > 0  # a chunk shorter than observe_every may record no row
+        last_of = lambda k: float(o[k][-1]) if has else float("nan")  # noqa: E731
         rows.append({
-            "t_s": float(o["time"][-1]), "step": int(o["step"][-1]),
-            "n_alive": int(o["n_alive"][-1]), "capacity": int(chunk.state.positions.shape[0]),
+            "t_s": float(np.asarray(st.time)), "step": step,
+            "n_alive": int(np.asarray(st.alive).sum()), "capacity": int(st.positions.shape[0]),
             "steps": steps, "wall_s": now - last, "s_per_step": (now - last) / max(steps, 1),
-            "dt_s": float(o["dt"][-1]), "limiter": LIMITERS[int(o["limiter"][-1])],
-            "max_field_V_m": float(o["max_field"][-1]), "max_field_z_m": float(o["max_field_z"][-1]),
-            "max_electron_density_m3": float(o["max_electron_density"][-1]),
-            "electrode_current_A": [float(x) for x in np.atleast_1d(o["electrode_current"][-1])],
+            "dt_s": last_of("dt"), "limiter": LIMITERS[int(o["limiter"][-1])] if has else None,
+            "max_field_V_m": last_of("max_field"), "max_field_z_m": last_of("max_field_z"),
+            "max_electron_density_m3": last_of("max_electron_density"),
+            "electrode_current_A": ([float(x) for x in np.atleast_1d(o["electrode_current"][-1])]
+                                    if has else None),
             "series": {"t_s": o["time"].tolist(), "max_field_V_m": o["max_field"].tolist(),
                        "max_field_z_m": o["max_field_z"].tolist()},
         })
