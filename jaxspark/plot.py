@@ -598,6 +598,8 @@ def plot_front(observables, *, gap: Optional[float] = None, title: Optional[str]
     axes[0].set_xlabel("t (ns)")
     axes[0].set_ylabel("max |E| (MV/m)")
     axes[0].set_title("maximum field", fontsize=9)
+    for a in axes:
+        a.ticklabel_format(axis="y", useOffset=False)
     axes[1].plot(mz[0] * 1e9, mz[1] * 1e3, "-", lw=1.2)
     axes[1].set_xlabel("t (ns)")
     axes[1].set_ylabel("z of max |E| (mm)")

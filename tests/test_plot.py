@@ -361,3 +361,18 @@ def test_plot_run_of_a_bounded_streamer_file(tmp_path):
                              "max_field_z": ([1e-9, 2e-9], [9e-3, 8e-3])}, gap=1.25e-2)
     assert front.axes[0].get_ylabel() == "max |E| (MV/m)"
     assert front.axes[2].lines[0].get_ydata() == pytest.approx([3.5, 4.5])  # L in mm
+
+
+def test_shepard_map_is_a_kernel_weighted_mean():
+    """The particles' |E| fallback of the maps: a linear field f = a + b z on a uniform ring
+    lattice comes back exactly (a symmetric kernel mean of a linear function) away from the
+    walls; points no particle reaches are NaN."""
+    from jaxspark.rz_maps import grid_centres, shepard_map
+
+    pos, h, _, _ = _ring_lattice(5e-4, 1.25e-2, 1)
+    f = 2.0e6 + 1e8 * pos[:, 1]
+    rg, zg = grid_centres(0.0, 3e-3, 6), grid_centres(3e-3, 9e-3, 12)
+    got = shepard_map(rg, zg, pos, f, h)
+    np.testing.assert_allclose(got, 2.0e6 + 1e8 * zg[None, :] * np.ones((6, 1)), rtol=1e-9)
+    far = shepard_map(np.array([0.5]), np.array([0.5]), pos, f, h)
+    assert np.isnan(far).all()
