@@ -304,7 +304,8 @@ def scan_steps(scene: Scene, state: State, params, nbrs, carry: dict, t_stop, *,
         full = observe(scene, st, info, cy, params)
         obs = full if names is None else {name: full[name] for name in names}
         for name, fn in extra.items():
-            obs[name] = jnp.asarray(fn(scene, st))
+            obs[name] = jnp.asarray(fn(scene, st, params) if getattr(fn, "uses_params", False)
+                                    else fn(scene, st))
         return obs
 
     per_step_ckpt = checkpoint in ("step", "sqrt")

@@ -759,7 +759,7 @@ class Scene:
 
         log_mobility (S,): mu -> mu exp(p) (momentum species: nu -> nu exp(-p));
         log_diffusion (S,): D -> D exp(p); log_energy_exchange (S,): nu' -> nu' exp(p);
-        log_external: external field scaled by exp(p);
+        log_external: external field scaled by exp(p) (a bounded scene: its electrode potentials);
         chemistry: the restricted mechanism's default_params() (only with chemistry).
         """
         import jax.numpy as jnp
