@@ -44,6 +44,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import matplotlib.pyplot as plt
 import numpy as np
+from IPython.display import display
 
 import jaxspark
 from jaxspark import calibrate as cal
@@ -78,10 +79,10 @@ for chunk in jaxspark.run.iterate(scene, t_end=WINDOW, chunk_steps=max(5, N_STEP
 obs = {k: np.concatenate([np.asarray(r[k]) for r in rows]) for k in rows[0]}
 fig = plot.plot_rz_maps(frames, domain=scene.domain, n_grid=60 if SMALL else 160,
                         title=scene.description)
-plt.show()
+display(fig)  # jaxspark.plot draws on matplotlib.figure.Figure (no pyplot state): display it
 series = {k: (obs["time"], obs[k]) for k in ("max_field", "max_field_z")}
 fig = plot.plot_front(series, gap=scene.domain[1][1], title="front diagnostics over the window")
-plt.show()
+display(fig)
 print(f"max|E|: {obs['max_field'][0] / 1e6:.4f} -> {obs['max_field'][-1] / 1e6:.4f} MV/m, "
       f"z(max|E|): {obs['max_field_z'][0] * 1e3:.4f} -> {obs['max_field_z'][-1] * 1e3:.4f} mm, "
       f"max n_e: {obs['max_electron_density'][0]:.3e} -> {obs['max_electron_density'][-1]:.3e} m^-3")
