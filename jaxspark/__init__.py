@@ -6,16 +6,10 @@ Everything is SI. See README.md for the model, the architecture map and the CLI.
 from __future__ import annotations
 
 from ._version import __version__
-from . import stop, units
-from .scene import ExternalField, Gas, ParticleSpecies, Safety, Scene, Solver, Transport
-from .setup import Setup
-from .state import State, make_state
-from .step import make_step
-from .run import Result, rollout, simulate
 
 __all__ = [
     "__version__",
-    # subpackages and modules (scenes, field, chemistry, ensemble, calibrate: imported on first use)
+    # subpackages and modules (imported on first use)
     "scenes", "field", "chemistry", "units", "stop", "ensemble", "calibrate", "refine",
     # what a run compiles
     "Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField", "Solver", "Safety",
@@ -27,25 +21,64 @@ __all__ = [
     "simulate", "rollout", "Result",
 ]
 
+_SCENE_PARTS = ("Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField", "Solver", "Safety")
+
 
 def __getattr__(name: str):
-    """``jaxspark.scenes``, ``.field``, ``.chemistry``, ``.ensemble``, ``.calibrate``: imported
-    on first access, so ``import jaxspark`` stays light."""
+    """Every public name is imported on first access (PEP 562), so ``import jaxspark`` (and the
+    CLI's ``summary``, which reads files with h5py and numpy only) does not import JAX."""
     if name == "scenes":
         import jaxspark.scenes
+
+        value = jaxspark.scenes
     elif name == "field":
         import jaxspark.field
+
+        value = jaxspark.field
     elif name == "chemistry":
         import jaxspark.chemistry
+
+        value = jaxspark.chemistry
+    elif name == "units":
+        import jaxspark.units
+
+        value = jaxspark.units
+    elif name == "stop":
+        import jaxspark.stop
+
+        value = jaxspark.stop
     elif name == "ensemble":
         import jaxspark.ensemble
+
+        value = jaxspark.ensemble
     elif name == "calibrate":
         import jaxspark.calibrate
+
+        value = jaxspark.calibrate
     elif name == "refine":
         import jaxspark.refine
+
+        value = jaxspark.refine
+    elif name in _SCENE_PARTS:
+        import jaxspark.scene
+
+        value = getattr(jaxspark.scene, name)
+    elif name == "Setup":
+        from .setup import Setup as value
+    elif name in ("State", "make_state"):
+        import jaxspark.state
+
+        value = getattr(jaxspark.state, name)
+    elif name == "make_step":
+        from .step import make_step as value
+    elif name in ("simulate", "rollout", "Result"):
+        import jaxspark.run
+
+        value = getattr(jaxspark.run, name)
     else:
         raise AttributeError(f"module 'jaxspark' has no attribute {name!r}")
-    return globals()[name]
+    globals()[name] = value
+    return value
 
 
 def __dir__():

@@ -582,6 +582,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                                 completed=interrupted is None and failure is None,
                                 final_step=int(last_state.step) if last_state is not None
                                 else step0)
+            if interrupted is None and failure is None and last_state is not None:
+                writer.close()  # reopened by store_frame_summary
+                store_frame_summary(out)
     finally:
         progress.close()
         if writer is not None:
@@ -760,8 +763,31 @@ def _power_and_ledgers(traj) -> dict[str, Any]:
     return out
 
 
+def store_frame_summary(path: str) -> None:
+    """Store ``jaxspark.diagnostics.summary`` of the file's last frame in the file (run_info
+    ``readback.SUMMARY_KEY`` / ``SUMMARY_STEP_KEY``): ``jaxspark summary`` then reads it back
+    with h5py and numpy only, without JAX or a compile. A failure is one line on stderr (the
+    summary then computes it)."""
+    from . import io as jio
+    from .readback import SUMMARY_KEY, SUMMARY_STEP_KEY
+
+    try:
+        traj = jio.read_h5md(path)
+        if not traj.n_frames:
+            return
+        values = importlib.import_module("jaxspark.diagnostics").summary(traj)
+        with jio.H5MDWriter.reopen(path) as w:
+            w.set_run_info(**{SUMMARY_KEY: json.dumps(_json_safe(dict(values or {}))),
+                              SUMMARY_STEP_KEY: int(traj.step[-1])})
+    except Exception as exc:  # noqa: BLE001 - reported, not hidden; the run itself succeeded
+        print(f"{PROG}: could not store the frame summary in {path} ({type(exc).__name__}: "
+              f"{' '.join(str(exc).split())}); `jaxspark summary` will compute it",
+              file=sys.stderr)
+
+
 def cmd_summary(args: argparse.Namespace) -> int:
     from . import io as jio
+    from .readback import stored_summary
 
     path = check_readable_file("summary", args.file)
     try:
@@ -770,14 +796,21 @@ def cmd_summary(args: argparse.Namespace) -> int:
         raise ConfigError(str(exc)) from None
     out = file_summary(traj)
     status = EXIT_OK
-    diagnostics = importlib.import_module("jaxspark.diagnostics")
-    try:
-        out.update(dict(diagnostics.summary(traj) or {}))
-    except Exception as exc:  # noqa: BLE001 - reported, not hidden
-        out["diagnostics_error"] = f"{type(exc).__name__}: {exc}"
-        print(f"{PROG}: diagnostics.summary failed: {type(exc).__name__}: {exc}",
-              file=sys.stderr)
-        status = EXIT_FAILURE
+    stored = stored_summary(traj)
+    if stored is not None:  # written by the run: no JAX, no compile
+        out.update(stored)
+    elif traj.n_frames:
+        print(f"{PROG} summary: {path} holds no stored summary of its last frame (an older "
+              "file or an unfinished run); computing it with JAX", file=sys.stderr)
+    if stored is None:
+        diagnostics = importlib.import_module("jaxspark.diagnostics")
+        try:
+            out.update(dict(diagnostics.summary(traj) or {}))
+        except Exception as exc:  # noqa: BLE001 - reported, not hidden
+            out["diagnostics_error"] = f"{type(exc).__name__}: {exc}"
+            print(f"{PROG}: diagnostics.summary failed: {type(exc).__name__}: {exc}",
+                  file=sys.stderr)
+            status = EXIT_FAILURE
     pretty = args.pretty if args.pretty is not None else sys.stdout.isatty()
     if pretty:
         print(summary_table(_json_safe(out)))

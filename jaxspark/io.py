@@ -27,8 +27,12 @@ from typing import Any, NamedTuple, Optional, Sequence
 import h5py
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from .geometry import check_geometry, spatial_dim
-from .state import State
+
+if TYPE_CHECKING:  # jaxspark.state imports JAX; reading a file needs only h5py and numpy
+    from .state import State
 
 __all__ = [
     "H5MD_VERSION",
@@ -732,6 +736,8 @@ class Trajectory:
             import jax
 
             key = jax.random.PRNGKey(0)
+        from .state import State
+
         return State(
             positions=jnp.asarray(p["position"][frame]),
             velocities=jnp.asarray(p["velocity"][frame]) if "velocity" in p
@@ -982,6 +988,7 @@ def save_checkpoint(path: str | os.PathLike, state: State, extra: Any = None, *,
     import jax
 
     from ._version import __version__
+    from .state import State
 
     p = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(p))
@@ -1018,6 +1025,8 @@ def load_checkpoint(path: str | os.PathLike, *, like_extra: Any = None) -> Check
     nested dict (e.g. a NamedTuple carry); its leaves are replaced by the stored ones.
     """
     import jax.numpy as jnp
+
+    from .state import State
 
     p = os.fspath(path)
     try:

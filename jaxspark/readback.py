@@ -3,14 +3,20 @@
 
 from __future__ import annotations
 
+import json
 import tomllib
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
 from . import units
 
-__all__ = ["resolved_scene", "run_data"]
+__all__ = ["resolved_scene", "run_data", "stored_summary", "SUMMARY_KEY", "SUMMARY_STEP_KEY"]
+
+#: /parameters/run attributes where ``jaxspark run`` stores ``jaxspark.diagnostics.summary`` of
+#: its last frame (a JSON object) and that frame's step
+SUMMARY_KEY = "frame_summary"
+SUMMARY_STEP_KEY = "frame_summary_step"
 
 
 def resolved_scene(scene_toml: str) -> dict:
@@ -71,3 +77,20 @@ def run_data(traj, frame: int = -1) -> dict[str, Any]:
         "softening": float(solver.get("softening", 0.0)), "kernel": kernel,
         "field": np.asarray(p["field"][frame], dtype=float) if "field" in p else None,
     }
+
+
+def stored_summary(traj) -> Optional[dict]:
+    """The ``jaxspark.diagnostics.summary`` values a run stored for its last frame (run_info
+    ``SUMMARY_KEY``), or None when the file holds none or they describe another frame than the
+    file's last (an older file, an interrupted or resumed run, a file written by hand)."""
+    info = traj.run_info
+    text, step = info.get(SUMMARY_KEY), info.get(SUMMARY_STEP_KEY)
+    if not isinstance(text, str) or step is None or not traj.n_frames:
+        return None
+    if int(step) != int(traj.step[-1]):
+        return None
+    try:
+        values = json.loads(text)
+    except ValueError:
+        return None
+    return values if isinstance(values, dict) else None

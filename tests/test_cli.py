@@ -662,6 +662,40 @@ def test_plot_calls_plot_module(monkeypatch, capsys, tmp_path):
     assert_usage_error(code, err, "exists and is not a directory")
 
 
+def test_summary_reads_the_run_stored_frame_summary_without_jax(fakes, capsys, tmp_path):
+    """A completed run stores diagnostics.summary of its last frame; `jaxspark summary` prints
+    the same values as recomputing them from the stored frames, and (in a fresh process) does
+    so without importing JAX. A stale stored summary (another frame) is recomputed, with a note."""
+    from jaxspark import diagnostics, readback
+
+    out = tmp_path / "run.h5"
+    code, _, err = run_cli(["run", "walk", "--n", "6", "--seed", "3", "--n-steps", "12",
+                            "--out", str(out), "--no-progress"], capsys)
+    assert code == 0, err
+    traj = io.read_h5md(out)
+    assert traj.run_info[readback.SUMMARY_STEP_KEY] == 12
+    recomputed = cli._json_safe({**cli.file_summary(traj), **diagnostics.summary(traj)})
+    assert {"particle_power_W", "centre_power_density_W_cm3",
+            "max_charge_density_C_m3"} <= set(recomputed)
+    code, stdout, err = run_cli(["summary", str(out)], capsys)
+    assert code == 0 and err == "", err
+    assert json.loads(stdout) == json.loads(json.dumps(recomputed))
+
+    probe = ("import json, sys; from jaxspark.cli import main; code = main(['summary', sys.argv[1]]); "
+             "print(json.dumps(sorted(m for m in sys.modules if m == 'jax' or m.startswith('jax.'))))")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(TESTS),
+                                                        os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-c", probe, str(out)], capture_output=True,
+                          text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    first, last = proc.stdout.strip().splitlines()
+    assert json.loads(last) == [] and json.loads(first) == json.loads(stdout)
+
+    # a summary stored for another frame (a resume cut short) is not used
+    stale = dataclasses.replace(traj, run_info={**traj.run_info, readback.SUMMARY_STEP_KEY: 5})
+    assert readback.stored_summary(stale) is None and readback.stored_summary(traj) is not None
+
+
 def test_summary_power_and_ledgers(capsys, tmp_path):
     """Power, energy ledger and charge ledger from the run driver's observables (synthetic
     numbers; the charge ledger closes to 1e-12 relative when built to close)."""
@@ -722,7 +756,7 @@ def test_summary_merges_diagnostics(monkeypatch, capsys, tmp_path):
     mod.summary = lambda traj: {"total_power_W": np.float64(2.5), "nan_value": float("nan")}
     monkeypatch.setitem(sys.modules, "jaxspark.diagnostics", mod)
     code, out, err = run_cli(["summary", str(path)], capsys)
-    assert code == 0, err
+    assert code == 0 and "no stored summary" in err and len(err.splitlines()) == 1, err
     s = json.loads(out)
     assert s["total_power_W"] == 2.5 and s["nan_value"] is None
     assert s["max_speed_m_s"] == 5.0 and s["max_speed_cm_s"] == 500.0

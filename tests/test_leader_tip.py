@@ -565,6 +565,9 @@ def summary_file(tmp_path_factory, scene):
     w.append(st)
     w.set_run_info(stop_reason="steady_state: test", wall_time_s=1.0, completed=True)
     w.close()
+    from jaxspark.cli import store_frame_summary
+
+    store_frame_summary(path)  # diagnostics.summary of the last frame, as a run stores it
     q = units.ELEMENTARY_CHARGE * np.asarray(st.counts)
     return path, q, v, np.asarray(env.E), np.asarray(st.positions), np.asarray(st.h)
 
@@ -573,8 +576,11 @@ def test_summary_reproduces_the_step_field_and_the_centre_definition(summary_fil
     from jaxspark import diagnostics as dg
     from jaxspark import io as jio
 
+    from jaxspark.readback import stored_summary
+
     path, q, v, e, pos, h = summary_file
-    s = dg.summary(jio.read_h5md(path))
+    s = stored_summary(jio.read_h5md(path))  # diagnostics.summary of the last frame
+    assert s is not None
     pk = q * np.sum(v * e, axis=1)  # W, with the step's own field
     assert s["particle_power_W"] == pytest.approx(float(pk.sum()), rel=1e-9)
     dens = float(dg.centre_power_density(pos, pk, h, radius=dg.CENTRE_RADIUS))
