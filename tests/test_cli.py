@@ -29,6 +29,7 @@ from jaxspark.state import make_state
 from jaxspark.validate import ConfigError, check_overrides
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
+STORE_FRAME_SUMMARY = cli.store_frame_summary
 EXAMPLE_CALIBRATION = os.path.join(TESTS, "..", "examples", "calibrate_avalanche.toml")
 
 
@@ -164,6 +165,8 @@ def fakes(monkeypatch):
     run.OBSERVABLE_UNITS = {}
     monkeypatch.setitem(sys.modules, "jaxspark.scenes", _fake_scenes_module())
     monkeypatch.setitem(sys.modules, "jaxspark.run", run)
+    # a completed run's frame summary (a JAX compile) only where a test asks for it
+    monkeypatch.setattr(cli, "store_frame_summary", lambda path: None)
     return run
 
 
@@ -662,12 +665,14 @@ def test_plot_calls_plot_module(monkeypatch, capsys, tmp_path):
     assert_usage_error(code, err, "exists and is not a directory")
 
 
-def test_summary_reads_the_run_stored_frame_summary_without_jax(fakes, capsys, tmp_path):
+def test_summary_reads_the_run_stored_frame_summary_without_jax(fakes, capsys, tmp_path,
+                                                                monkeypatch):
     """A completed run stores diagnostics.summary of its last frame; `jaxspark summary` prints
     the same values as recomputing them from the stored frames, and (in a fresh process) does
     so without importing JAX. A stale stored summary (another frame) is recomputed, with a note."""
     from jaxspark import diagnostics, readback
 
+    monkeypatch.setattr(cli, "store_frame_summary", STORE_FRAME_SUMMARY)
     out = tmp_path / "run.h5"
     code, _, err = run_cli(["run", "walk", "--n", "6", "--seed", "3", "--n-steps", "12",
                             "--out", str(out), "--no-progress"], capsys)
