@@ -32,7 +32,7 @@ import numpy as np
 from . import capacity
 from .state import State
 
-__all__ = ["SpawnInfo", "reaction_hosts", "spawn_pairs", "host_kernel_sums", "local_changes",
+__all__ = ["SpawnInfo", "reaction_hosts", "spawn_pairs", "host_kernel_sums", "companions", "local_changes",
            "check_mechanism_species", "check_rates"]
 
 
@@ -102,6 +102,33 @@ def host_kernel_sums(scene, state: State, pairs):
     return gather, scatter
 
 
+# a host without a companion spawns one when a step's product exceeds this fraction of its own
+# count; smaller products go onto the carriers within its support
+COMPANION_SPAWN_FRACTION = 1e-3
+
+
+def companions(state: State, pairs, mask_s, frac: float):
+    """(N,) int32: for every particle k the nearest particle l in ``mask_s`` whose kernel nearly
+    coincides with k's, |x_l - x_k| <= frac h_k and |h_l - h_k| <= frac h_k (ties: the lowest
+    index); N where there is none. Over the neighbour pairs ``pairs`` (2, P)."""
+    n = state.positions.shape[0]
+    a = jnp.clip(pairs[0], 0, n - 1).astype(jnp.int32)
+    b = jnp.clip(pairs[1], 0, n - 1).astype(jnp.int32)
+    valid = (pairs[0] < n) & (pairs[1] < n) & (pairs[0] >= 0) & (pairs[1] >= 0) & (a != b)
+    valid = valid & state.alive[a] & state.alive[b] & mask_s[b]
+    d = jax.lax.stop_gradient(state.positions[a] - state.positions[b])
+    r = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    ha = jax.lax.stop_gradient(state.h[a])
+    hb = jax.lax.stop_gradient(state.h[b])
+    ok = valid & (r <= frac * ha) & (jnp.abs(hb - ha) <= frac * ha)
+    seg = jnp.where(ok, a, n)
+    big = jnp.asarray(jnp.inf, r.dtype)
+    rmin = jax.ops.segment_min(jnp.where(ok, r, big), seg, num_segments=n + 1)[:n]
+    best = ok & (r <= rmin[a])
+    idx = jax.ops.segment_min(jnp.where(best, b, n), jnp.where(best, a, n), num_segments=n + 1)[:n]
+    return jnp.minimum(idx, n).astype(jnp.int32)
+
+
 def local_changes(scene, mech, state: State, volume, amounts, pairs):
     """(count changes dc (N,), spawned rows: (slots (N P,), counts (N P,), species (N P,)),
     SpawnInfo) of one chemistry stage from per-reaction amounts xi (N, R) m^-3 (module
@@ -142,17 +169,29 @@ def local_changes(scene, mech, state: State, volume, amounts, pairs):
             a_c = jnp.where(norm_c[s] > 0, cons / jnp.where(norm_c[s] > 0, norm_c[s], 1.0), 0.0)
             coefs.append(jnp.where(masks[hs], a_c, 0.0))
             targets.append((s, True))
-    # products off the host: onto carriers within k's support, or spawned at x_k
+    # products off the host: onto its companion, onto carriers within k's support, or
+    # spawned at x_k
     pairs_sp = spawn_pairs(mech)
+    frac = float(getattr(scene.solver, "product_companion", 0.0))
     spawn_amount = []
     for s, hs, js in pairs_sp:
         prod = sum(nu[s, j] * ev[:, j] for j in js)
         prod = jnp.where(masks[hs], prod, 0.0)
         has = norm_w[s] > 0
-        a_p = jnp.where(has, prod / jnp.where(has, norm_w[s], 1.0), 0.0)
+        if frac > 0:
+            comp = companions(state, pairs, masks[s], frac)
+            has_c = masks[hs] & (comp < n)
+            dc = dc + jax.ops.segment_sum(jnp.where(has_c, prod, 0.0), jnp.where(has_c, comp, n),
+                                          num_segments=n + 1)[:n]
+            prod = jnp.where(has_c, 0.0, prod)
+            big = prod > COMPANION_SPAWN_FRACTION * jnp.abs(c)
+            kern = has & ~big
+        else:
+            kern = has
+        a_p = jnp.where(kern, prod / jnp.where(has, norm_w[s], 1.0), 0.0)
         coefs.append(a_p)
         targets.append((s, False))
-        spawn_amount.append(jnp.where(has, 0.0, prod))
+        spawn_amount.append(jnp.where(kern, 0.0, prod))
     if coefs:
         recv = scatter(jnp.stack(coefs, axis=-1), state.alive)
         for i, (s, weighted) in enumerate(targets):

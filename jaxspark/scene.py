@@ -317,6 +317,11 @@ class Solver:
     spare_capacity: when spawned reaction products ("kernel_local") find no free slot, the
     driver grows the State to (1 + spare_capacity) x its size and recomputes the chunk; 0: no
     growth, such a reaction is an error naming it and its species (jaxspark.products).
+    product_companion ("kernel_local"): a reaction's product of another species goes whole onto
+    the host's companion, the nearest particle of that species with |x_l - x_k| <= f h_k and
+    |h_l - h_k| <= f h_k (f = product_companion); a host without one whose product is
+    significant spawns it at x_k with h_k, so the charge an avalanche makes is neutral where it
+    forms (jaxspark.products.companions); 0: the kernel-weighted placement only.
     """
 
     field_method: str = "direct"
@@ -347,6 +352,7 @@ class Solver:
     refinement: Optional[Any] = None
     spare_capacity: float = 1.0
     density: Optional[str] = None
+    product_companion: float = 0.25
 
     @property
     def density_form(self) -> str:
@@ -378,6 +384,7 @@ class Solver:
             raise _err("Solver.chemistry_coupling", self.chemistry_coupling, f"one of {CHEMISTRY_COUPLINGS}")
         _check_nonneg("Solver.softening", self.softening)
         _check_nonneg("Solver.spare_capacity", self.spare_capacity)
+        _check_nonneg("Solver.product_companion", self.product_companion)
         if self.mesh is not None:
             m = tuple(self.mesh)
             if len(m) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool)

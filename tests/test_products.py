@@ -54,7 +54,8 @@ def _scene(free=0, spare=1.0, mech=None, species=("e", "M+")):
                  chemistry=mech or _mech(), gas=Gas(number_density=2.5e25),
                  solver=Solver(field_kernel=None, chemistry_method="exponential",
                                chemistry_substeps=1, chemistry_coupling="kernel_local",
-                               limit_chemistry=False, spare_capacity=spare),
+                               limit_chemistry=False, spare_capacity=spare,
+                               product_companion=0.0),
                  t_end=2e-10, chunk_steps=5, observe_every=1)
 
 
@@ -136,18 +137,21 @@ def test_negative_rate_is_refused():
         Mechanism(_mech().species, (Reaction(("e",), ("e", "e", "M+"), Constant(-1.0), "ionization"),))
 
 
-@pytest.mark.xfail(strict=False, reason="axisym: count changes at up to 2.5 h_k from the host at "
-                   "1e-3 of the largest change (the 1-d test and the spawn positions pass); "
-                   "the difference-of-stages isolation or the pair list needs a closer look")
 def test_axisym_products_within_host_support():
     """Leader-tip multi state (axisym rings, n = 200): one electron ring k at a time carries
     1e12 electrons (all others empty); the changes its reactions make (the difference to the
     same stage without it, dt = 1e-13 s) lie within its own support 2 h_k, their |count|-
     weighted centroid within h_k of it (the ledger over 6 hosts), and they conserve charge to
-    1e-9 of the electron ring's change."""
+    1e-9 of the electron ring's change. The stage is isolated with the applied field only
+    (space_charge off): with space charge k's 1.6e-7 C changes the field, hence every rate
+    coefficient, at every particle, which showed as changes up to 2.5 h_k away at 1e-3 of the
+    largest (not a placement of k's products)."""
+    import dataclasses
+
     from jaxspark.step import chemistry_stage, make_step
 
     scene = jaxspark.scenes.get("leader-tip", model="multi", n=200, zone_electrons=0)
+    scene = dataclasses.replace(scene, space_charge=False)
     st = scene.initial_state()
     sp = np.asarray(st.species)
     e = np.flatnonzero((sp == 0) & np.asarray(st.alive))
@@ -183,8 +187,8 @@ def test_axisym_products_within_host_support():
         for p in pos[alive & ~alive0]:
             if not (len(spawn_b) and np.min(np.linalg.norm(spawn_b - p, axis=1)) < 1e-12):
                 assert np.linalg.norm(p - x) <= 1e-12 * h
-        # the carriers already there (below 1e-3: reactions at other hosts fed, within the same
-        # step, by the densities k lends them: second order in dt)
+        # the carriers already there (below 1e-3 of the largest change: rounding of the
+        # differences of the stages)
         off = alive0 & (np.abs(d) > 1e-3 * np.abs(d).max())
         off[k] = False
         assert off.any() and r[off].max() <= 2.0 * h * (1 + 1e-9), (k, r[off].max() / h)

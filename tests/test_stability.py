@@ -171,7 +171,7 @@ def _growing_plasma(drift_scheme="explicit", dt_fixed=None, n_sheets=40):
                   solver=Solver(field_kernel=None, chemistry_method="exponential",
                                 chemistry_substeps=1, chemistry_coupling="kernel_local",
                                 limit_chemistry=False, drift_scheme=drift_scheme,
-                                dt_fixed=dt_fixed),
+                                dt_fixed=dt_fixed, product_companion=0.0),
                   t_end=1e-8)
     return scene
 
@@ -217,3 +217,95 @@ def test_chemistry_growing_conductivity_explicit_fails_reactive_limit_and_semi_i
     semi, dts = _perturbation_history(_growing_plasma("semi_implicit", dt_fixed=0.5 / _R0), 4)
     ratio = semi / np.exp(_NU * np.cumsum(dts))
     assert np.all(ratio <= 2.0), ratio
+
+
+# ---------------------------------------------------------------------------------------------
+# an avalanche's charge where it forms (issue 19: the leader tip with seed electrons)
+# ---------------------------------------------------------------------------------------------
+_A_ION = 1e10   # 1/s: k(E) = A exp(-(B / (E/N in Td))^2), B = 400 Td
+_B_ION = 400.0
+_E0 = 5e6       # V/m applied (-x): 200 Td at N = 2.5e25, k = A e^-4
+_H = 1e-4       # m
+
+
+def _avalanche_sheet(companion):
+    """One immobile electron sheet at x = 0 (5e13 m^-2) ionising at the field-dependent rate
+    k(E) = A exp(-(B/(E/N))^2) (e -> 2e + M+), an M+ sheet with 1e-6 of its count at 0.8 h
+    (within its support, outside the companion radius 0.25 h), applied field E0 along -x, space
+    charge on, 4 free slots. ``companion``: Solver.product_companion."""
+    from jaxspark import units
+    from jaxspark.chemistry.mechanism import FieldExponential, Mechanism, Reaction, Species
+    from jaxspark.scene import ExternalField, Gas, ParticleSpecies, Scene, Solver, Transport
+    from jaxspark.state import make_state
+
+    mech = Mechanism((Species("e", -1, units.ELECTRON_MASS), Species("M+", 1, 28.85 * units.AMU)),
+                     (Reaction(("e",), ("e", "e", "M+"),
+                               FieldExponential(_A_ION, _B_ION, 0.0, gas_order=0), "ionization"),),
+                     name="field_ionisation")
+    c0 = 5e13
+    pos = np.array([[0.0], [0.8 * _H], [0.0], [0.0], [0.0], [0.0]])
+    counts = np.array([c0, 1e-6 * c0, 0.0, 0.0, 0.0, 0.0])
+    sp = np.array([0, 1, 1, 1, 1, 1], np.int32)
+    alive = np.array([True, True, False, False, False, False])
+
+    def init(scene, key):
+        return make_state(pos, counts, geometry="1d", species=sp, h=_H, alive=alive, key=key)
+
+    imm = Transport(motion="immobile")
+    return Scene(name="avalanche-sheet", geometry="1d", domain=((-1e-2, 1e-2),),
+                 species=(ParticleSpecies("e", -1, units.ELECTRON_MASS, imm),
+                          ParticleSpecies("M+", 1, 28.85 * units.AMU, imm)),
+                 initial=init, external=ExternalField.uniform((-_E0,)), space_charge=True,
+                 chemistry=mech, gas=Gas(number_density=2.5e25),
+                 solver=Solver(field_kernel=None, chemistry_method="exponential",
+                               chemistry_substeps=1, chemistry_coupling="kernel_local",
+                               product_companion=companion, dt_fixed=2e-9),
+                 t_end=1e-7)
+
+
+def _avalanche_history(scene, n_steps):
+    """(|E| at the electron sheet over E0 after each step, electron count after each step)."""
+    from jaxspark.step import make_step
+
+    st = scene.initial_state()
+    stepper = make_step(scene)
+    params = scene.default_params()
+    nbrs = stepper.neighbors(st)
+    E, ce = [], []
+    for _ in range(n_steps):
+        st, nbrs, info = stepper.step(st, params, nbrs)
+        assert not bool(info.spawn_overflow)
+        env = stepper.environment(st, params, nbrs)
+        E.append(float(np.asarray(env.E_abs)[0]) / _E0)
+        ce.append(float(st.counts[0]))
+    return np.array(E), np.array(ce), st
+
+
+def test_avalanche_products_neutral_where_they_form():
+    """The leader tip's runaway in small: a growing electron sheet whose ions are booked on the
+    M+ sheet 0.8 h away (Solver.product_companion = 0, the kernel placement) separates the
+    charge it makes; the M+ sheet's field adds to the applied one at the electrons, which ionise
+    faster: after 10 steps of 2 ns (e-fold ~ 5 ns at E0) |E| there exceeds 3 E0 (Gauss:
+    E0 + e (c_e - c0) / (2 eps0)) and keeps growing. With the companion (0.25 h) the first
+    step spawns an M+ sheet at x = 0 with the same h that takes every later product: the field
+    at the electrons stays E0 (a sheet at the same x adds nothing, exact Gauss) and their count
+    grows as exp(k t) (the rate law in numpy at that field)."""
+    from jaxspark import units
+
+    E_bad, ce_bad, _ = _avalanche_history(_avalanche_sheet(0.0), 10)
+    c0 = 5e13
+    gauss = 1.0 + units.ELEMENTARY_CHARGE * (ce_bad - c0 * (1 - 1e-6)) / (2 * units.EPS0 * _E0)
+    assert np.allclose(E_bad, gauss, rtol=1e-6), (E_bad, gauss)
+    assert E_bad[-1] > 3.0 and np.all(np.diff(E_bad) > 0), E_bad
+    E_ok, ce_ok, st = _avalanche_history(_avalanche_sheet(0.25), 10)
+    assert np.allclose(E_ok, 1.0 + units.ELEMENTARY_CHARGE * 1e-6 * c0 / (2 * units.EPS0 * _E0),
+                       rtol=1e-9), E_ok
+    k0 = _A_ION * math.exp(-(_B_ION / (E_ok[0] * _E0 / 2.5e25 * 1e21)) ** 2)
+    t = 2e-9 * np.arange(1, 11)
+    assert np.allclose(ce_ok, c0 * np.exp(k0 * t), rtol=1e-9), (ce_ok / (c0 * np.exp(k0 * t)))
+    alive, sp = np.asarray(st.alive), np.asarray(st.species)
+    new = alive & (np.arange(6) >= 2)
+    assert new.sum() == 1 and sp[new][0] == 1
+    assert float(st.positions[new][0, 0]) == 0.0 and float(st.h[new][0]) == _H
+    q = -float(st.counts[0]) + float(np.sum(np.asarray(st.counts)[alive & (sp == 1)]))
+    assert abs(q - (-c0 + 1e-6 * c0)) <= 1e-12 * float(st.counts[0])

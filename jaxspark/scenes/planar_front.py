@@ -248,6 +248,9 @@ def planar_front(*, field: float = 1e7, mechanism: str = "air_analytic",
         chemistry=mech, gas=Gas(number_density=N),
         solver=Solver(field_kernel=None, chemistry_method="exponential", chemistry_substeps=1,
                       chemistry_coupling=coupling, limit_chemistry=False,
+                      # the sheets share one lattice: the kernel placement (validated against
+                      # v*) keeps the deposit smooth; a companion would be nearest-sheet
+                      product_companion=0.0,
                       safety=Safety(cfl=0.5, diffusion=0.2)),
         t_end=T, observe_every=10 * n_obs, chunk_steps=200, seed=seed,
         reference=LeadingEdge(mechanism, fld, N), observers=(FrontPosition(),),
