@@ -6,6 +6,10 @@ else its first product) as ev_kj = xi_kj V_k events (xi: the amount integrated a
 densities, m^-3; V_k = 1/N_k, m^d). Every other species s it changes is booked within k's own
 support, with the weights of k's kernel, w_kl = W(|x_k - x_l|, h_k) (no self pair):
 
+- with Solver.product_companion f > 0, a product (nu_sj > 0) whole onto k's companion, the
+  nearest species-s particle with h_l = h_k within f h_k (:func:`companions`); a host without
+  one whose product exceeds COMPANION_SPAWN_FRACTION of its count spawns it at x_k with h_k,
+  so an avalanche's charge is neutral where it forms; otherwise, and with f = 0:
 - a product (nu_sj > 0) onto the species-s particles l with w_kl > 0: dc_l += P_ks w_kl /
   sum_l' w_kl', P_ks = sum_j nu_sj ev_kj, so what arrives is exactly what k made;
 - where no species-s particle lies within k's support, P_ks is a new particle of species s
@@ -105,12 +109,16 @@ def host_kernel_sums(scene, state: State, pairs):
 # a host without a companion spawns one when a step's product exceeds this fraction of its own
 # count; smaller products go onto the carriers within its support
 COMPANION_SPAWN_FRACTION = 1e-3
+# a companion shares the host's kernel: |h_l - h_k| <= this x h_k (a spawned one has h_k exactly)
+COMPANION_H_RTOL = 1e-6
 
 
 def companions(state: State, pairs, mask_s, frac: float):
-    """(N,) int32: for every particle k the nearest particle l in ``mask_s`` whose kernel nearly
-    coincides with k's, |x_l - x_k| <= frac h_k and |h_l - h_k| <= frac h_k (ties: the lowest
-    index); N where there is none. Over the neighbour pairs ``pairs`` (2, P)."""
+    """(N,) int32: for every particle k the nearest particle l in ``mask_s`` with k's kernel,
+    |h_l - h_k| <= COMPANION_H_RTOL h_k, within |x_l - x_k| <= frac h_k (ties: the lowest
+    index); N where there is none. Over the neighbour pairs ``pairs`` (2, P). A kernel that
+    differs by a fraction f leaves f of the pair's charge unscreened where it forms: a
+    companion must share h, not only lie near."""
     n = state.positions.shape[0]
     a = jnp.clip(pairs[0], 0, n - 1).astype(jnp.int32)
     b = jnp.clip(pairs[1], 0, n - 1).astype(jnp.int32)
@@ -120,7 +128,7 @@ def companions(state: State, pairs, mask_s, frac: float):
     r = jnp.sqrt(jnp.sum(d * d, axis=-1))
     ha = jax.lax.stop_gradient(state.h[a])
     hb = jax.lax.stop_gradient(state.h[b])
-    ok = valid & (r <= frac * ha) & (jnp.abs(hb - ha) <= frac * ha)
+    ok = valid & (r <= frac * ha) & (jnp.abs(hb - ha) <= COMPANION_H_RTOL * ha)
     seg = jnp.where(ok, a, n)
     big = jnp.asarray(jnp.inf, r.dtype)
     rmin = jax.ops.segment_min(jnp.where(ok, r, big), seg, num_segments=n + 1)[:n]

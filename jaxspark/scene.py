@@ -318,8 +318,8 @@ class Solver:
     driver grows the State to (1 + spare_capacity) x its size and recomputes the chunk; 0: no
     growth, such a reaction is an error naming it and its species (jaxspark.products).
     product_companion ("kernel_local"): a reaction's product of another species goes whole onto
-    the host's companion, the nearest particle of that species with |x_l - x_k| <= f h_k and
-    |h_l - h_k| <= f h_k (f = product_companion); a host without one whose product is
+    the host's companion, the nearest particle of that species with the host's h within
+    |x_l - x_k| <= f h_k (f = product_companion); a host without one whose product is
     significant spawns it at x_k with h_k, so the charge an avalanche makes is neutral where it
     forms (jaxspark.products.companions); 0: the kernel-weighted placement only.
     """

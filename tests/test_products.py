@@ -142,7 +142,7 @@ def test_axisym_products_within_host_support():
     1e12 electrons (all others empty); the changes its reactions make (the difference to the
     same stage without it, dt = 1e-13 s) lie within its own support 2 h_k, their |count|-
     weighted centroid within h_k of it (the ledger over 6 hosts), and they conserve charge to
-    1e-9 of the electron ring's change. The stage is isolated with the applied field only
+    1e-9 of the electron ring's change (plus the round-off of the totals). The stage is isolated with the applied field only
     (space_charge off): with space charge k's 1.6e-7 C changes the field, hence every rate
     coefficient, at every particle, which showed as changes up to 2.5 h_k away at 1e-3 of the
     largest (not a placement of k's products)."""
@@ -170,7 +170,7 @@ def test_axisym_products_within_host_support():
     alive0 = np.asarray(st.alive)
     c0 = np.asarray(st.counts).copy()
     c0[e] = 0.0
-    base, pos_b, _, alive_b = stage(c0)
+    base, pos_b, sp_b, alive_b = stage(c0)
     spawn_b = pos_b[alive_b & ~alive0]
     for k in np.random.default_rng(0).choice(e, size=6, replace=False):
         c = c0.copy()
@@ -178,8 +178,11 @@ def test_axisym_products_within_host_support():
         got, pos, spn, alive = stage(c)
         d = got - base
         d[k] -= 1e12
-        q = z[spn] * d
-        assert abs(q.sum()) <= 1e-9 * abs(d[k]), (k, q.sum(), d[k])
+        # charge: the two stages' totals differ by k's initial charge only (a spawned slot may
+        # hold another species in the two stages: each total with its own species)
+        q = z[spn] @ got - z[sp_b] @ base - z[0] * 1e12
+        scale = np.abs(got).sum() + np.abs(base).sum()
+        assert abs(q) <= 1e-9 * abs(d[k]) + 1e-14 * scale, (k, q, d[k], scale)
         h = float(st.h[k])
         x = np.asarray(st.positions)[k]
         r = np.linalg.norm(pos - x, axis=1)

@@ -672,8 +672,10 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
     equation eq. 3) or "drift" (the local-field limit of eq. 2; with the energy equation).
     zone_electrons (multi): how many of the n particles are seed electrons inside the
     ionisation zone (-1: max(4, n / 20); 0, the default: none, the electrons only outside the
-    zone edge). With zone electrons the multi model still runs away (at ~0.4 ns at n = 200,
-    docs/benchmarks/leader_tip_multi.json); without them it runs to 125 ns at n = 200.
+    zone edge). Their avalanches grow at ~6e10 /s near the tip; the "kernel_local" coupling
+    books each one's ions on a companion ring with the electron ring's own h and position
+    (Solver.product_companion), so the charge they make is neutral where it forms and the step
+    follows the dielectric relaxation of the plasma they make (docs/benchmarks/leader_tip_multi.json).
     """
     if model not in ("net", "multi"):
         raise _err("model", model, "'net' (one net-charge species) or 'multi' (e, M+, M-)")
