@@ -321,7 +321,7 @@ class Solver:
     the host's companion, the nearest particle of that species with the host's h within
     |x_l - x_k| <= f h_k (f = product_companion); a host without one whose product is
     significant spawns it at x_k with h_k, so the charge an avalanche makes is neutral where it
-    forms (jaxspark.products.companions); 0: the kernel-weighted placement only.
+    forms (jaxspark.products.companions); 0 (default): the kernel-weighted placement only.
     """
 
     field_method: str = "direct"
@@ -352,7 +352,7 @@ class Solver:
     refinement: Optional[Any] = None
     spare_capacity: float = 1.0
     density: Optional[str] = None
-    product_companion: float = 0.25
+    product_companion: float = 0.0
 
     @property
     def density_form(self) -> str:

@@ -672,10 +672,10 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
     equation eq. 3) or "drift" (the local-field limit of eq. 2; with the energy equation).
     zone_electrons (multi): how many of the n particles are seed electrons inside the
     ionisation zone (-1: max(4, n / 20); 0, the default: none, the electrons only outside the
-    zone edge). Their avalanches grow at ~6e10 /s near the tip; the "kernel_local" coupling
-    books each one's ions on a companion ring with the electron ring's own h and position
-    (Solver.product_companion), so the charge they make is neutral where it forms and the step
-    follows the dielectric relaxation of the plasma they make (docs/benchmarks/leader_tip_multi.json).
+    zone edge). Their avalanches grow at ~6e10 /s near the tip; with zone electrons the
+    "kernel_local" coupling books each one's ions on a companion ring with the electron ring's
+    own h and position (Solver.product_companion = 0.25), so the charge they make is neutral
+    where it forms. The run still runs away (~1.1 ns at n = 60; 0.2 ns without companions).
     """
     if model not in ("net", "multi"):
         raise _err("model", model, "'net' (one net-charge species) or 'multi' (e, M+, M-)")
@@ -702,6 +702,8 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
         raise _err("zone_electrons", zone_electrons, "-1 (n / 20, at least 4), 0 (default) or a number of particles")
     zone_e = (max(4, int(n) // 20) if zone_electrons < 0 else int(zone_electrons)) if model == "multi" else 0
     spare = int(n) // 2 if model == "multi" else 0
+    if zone_e:  # avalanches: their ions on companion rings with the electron ring's own h
+        solver = dataclasses.replace(solver, product_companion=0.25)
     init = LeaderTipInitial(n=int(n), model=model, weight=weight, exact_charge=bool(exact_charge),
                             physics=physics, h_eta=solver.h_eta, zone_electrons=zone_e,
                             spare=spare)
