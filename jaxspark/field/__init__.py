@@ -79,7 +79,7 @@ def _mesh_kwargs(geometry, softening, kernel, h, mask, mesh_, h_max, boundary):
 
 
 def electric_field(positions, charges, *, geometry=None, softening=0.0, kernel=None, h=None, method=None,
-                   theta=0.5, mask=None, boundary=None, mesh=None, h_max=None):
+                   theta=0.5, mask=None, boundary=None, mesh=None, h_max=None, neighbors=None):
     """Electric field at each particle, E (N, d) [V/m].
 
     Free space (``method`` "direct" (default without a boundary) | "tree" | "auto", geometry
@@ -93,7 +93,7 @@ def electric_field(positions, charges, *, geometry=None, softening=0.0, kernel=N
         return _mesh_mod.electric_field(positions, charges, **_mesh_kwargs(geometry, softening, kernel, h, mask, mesh,
                                                                       h_max, boundary))
     return _direct.electric_field(positions, charges, geometry=geometry or "3d", softening=softening, kernel=kernel,
-                                  h=h, method=method or "direct", theta=theta, mask=mask)
+                                  h=h, method=method or "direct", theta=theta, mask=mask, neighbors=neighbors)
 
 
 def electric_potential(positions, charges, *, geometry=None, softening=0.0, kernel=None, h=None, method=None,

@@ -161,6 +161,10 @@ def _lift(u, v, form: str, kernel, length):
         eu, deu = _kernel_lift(u, length, kernel)
         ev, dev = _kernel_lift(v, length, kernel)
         return eu + ev, deu, dev
+    if form == "capped":  # D2 = max(d^2, L^2), S2 = s^2 + (D2 - d^2): finite at d = 0
+        cap2 = length * length
+        inside = u < cap2
+        return jnp.where(inside, cap2 - u, 0.0), jnp.where(inside, -1.0, 0.0), jnp.zeros_like(v)
     raise ValueError(f"form: unknown softening form {form!r}")
 
 
@@ -300,9 +304,13 @@ def _ring_field_jacobian(r, z, a, z0, length, form, kernel, n_iter, need_length:
     f_dd, f_ds, f_ss = (_materialize(x, one) for x in (f_dd, f_ds, f_ss))
     f_d, f_s, phi_u, phi_v = t["f_d"], t["f_s"], t["phi_u"], t["phi_v"]
     phi_ul = phi_vl = None
-    if form == "kernel":
-        lifts = (t["eu"], t["ev"]) + _kernel_lift_derivatives(t["u"], length, kernel) + \
-            _kernel_lift_derivatives(t["v"], length, kernel)
+    if form in ("kernel", "capped"):
+        if form == "kernel":
+            lifts = (t["eu"], t["ev"]) + _kernel_lift_derivatives(t["u"], length, kernel) + \
+                _kernel_lift_derivatives(t["v"], length, kernel)
+        else:  # eps2 = max(L^2 - u, 0): e' = -[u < L^2], e'' = 0, de/dL = 2 L [u < L^2]
+            z = jnp.zeros_like(t["u"])
+            lifts = (t["eu"], z, z, -2.0 * length * t["eu"], z, z, z, z)
         eu1, ev1, eu2, eu_l, eu1_l, ev2, ev_l, ev1_l = (_materialize(x, one) for x in lifts)
         pu, pv = 1.0 + eu1, 1.0 + ev1
         fds = f_d + f_s

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from .._checks import concrete
 from .pair import PairModel, coulomb_constant, pair_field, pair_length, pair_potential
+from .pair import point_field_factor
 from .pair import resolve_pair_model
 from ._inputs import METHODS, check_common, check_targets, masked, softening_lengths
 
@@ -58,8 +59,15 @@ def _block_sum(model, kind, exclude_self, tgt, hti, ii, src, q, hs, length, ncol
         L = pair_length(hti[:, None], hs[None, :])
     qq = q[None, :]
     if kind == "field":
-        comps = pair_field(model, tc, sc, L)
-        return jnp.stack([jnp.sum(c * qq, axis=1) for c in comps], axis=0)
+        if model.geometry == "axisym":
+            comps = pair_field(model, tc, sc, L)
+            return jnp.stack([jnp.sum(c * qq, axis=1) for c in comps], axis=0)
+        dx = tuple(t - s for t, s in zip(tc, sc))
+        r2 = dx[0] * dx[0]
+        for c in dx[1:]:
+            r2 = r2 + c * c
+        gq = point_field_factor(model, r2, L) * qq  # the charge folded in once per pair
+        return jnp.stack([jnp.sum(gq * c, axis=1) for c in dx], axis=0)
     p = pair_potential(model, tc, sc, L)
     if exclude_self:
         p = jnp.where(ii[:, None] == jnp.arange(ncols)[None, :], 0.0, p)
@@ -184,6 +192,7 @@ def electric_field(
     method: str = "direct",
     theta: float = 0.5,
     mask: Optional[Bool[ArrayLike, " n"]] = None,
+    neighbors=None,
 ) -> Float[Array, "n d"]:
     """Electric field at each particle from all the others, E (N, d) [V/m].
 
@@ -199,6 +208,11 @@ def electric_field(
     diverging self term is left out. mask (N,) bool: dead particles carry no charge (their own
     field is still computed). method "direct" (blocked all pairs), "tree" (jaxspark.field.tree),
     "auto" (tree.choose_method). Works under jit / vmap / grad.
+    SPH kernels with method "direct": the capped bare sum over all pairs plus the kernel
+    correction over the near pairs (jaxspark.field.near): ``neighbors`` a
+    jaxspark.neighbors.NeighborList whose radius covers support x h (the particles it leaves
+    out, e.g. dead ones, get the far part only), or None (a candidate list is built here). An
+    overflowed or too short list falls back to the all-pairs kernel sum.
     """
     n = check_common(positions, charges, geometry, softening, kernel, h, mask, method, theta)
     if geometry == "1d":
@@ -212,10 +226,17 @@ def electric_field(
         )
     model = resolve_pair_model(geometry, softening, kernel)
     length, hv = softening_lengths(model, softening, h)
-    return direct_sum(
-        model, positions, positions, masked(charges, mask), length,
-        kind="field", source_h=hv, target_h=hv, exclude_self=False,
-    )
+    q = masked(charges, mask)
+
+    def dense():
+        return direct_sum(model, positions, positions, q, length,
+                          kind="field", source_h=hv, target_h=hv, exclude_self=False)
+
+    if model.form == "kernel":  # capped all-pairs sum + near correction (jaxspark.field.near)
+        from .near import kernel_field
+
+        return kernel_field(model, positions, q, h, neighbors=neighbors, dense=dense)[0]
+    return dense()
 
 
 def electric_potential(

@@ -13,6 +13,9 @@ C = 1/(4 pi eps0) in "3d" and "axisym", 1/(2 pi eps0) in "2d" (charges per metre
   plummer  g = (r^2 + h^2)^-3/2               p = (r^2 + h^2)^-1/2
   kernel   g = h^-3 M(q)/q^3, q = r/h         p = h^-1 P(q)   (charge smeared over the 3-D kernel;
            M the enclosed kernel mass; exactly Coulomb for r >= support h; jaxspark.kernels)
+  capped   g = max(r^2, L^2)^-3/2             p = max(r^2, L^2)^-1/2  (the far part of the kernel
+           sum, L = support h: jaxspark.field.near; 2d: 1/max(r^2, L^2), -ln max(r^2, L^2)/2;
+           rings: the bare ring with d^2 -> max(d^2, L^2), jaxspark.field.axisym)
 "2d" (line charges, lambda in C/m; potential referenced to 1 m):
   coulomb  g = 1/r^2                         p = -ln r
   alpha == plummer   g = 1/(r^2 + alpha^2)    p = -ln(r^2 + alpha^2)/2
@@ -57,7 +60,7 @@ __all__ = [
     "pair_potential",
 ]
 
-FORMS = ("coulomb", "alpha", "plummer", "kernel")
+FORMS = ("coulomb", "alpha", "plummer", "kernel", "capped")
 KERNEL_CHOICES = ("plummer",) + SOFTENED_KERNELS
 
 
@@ -129,6 +132,12 @@ def point_field_factor(model: PairModel, r2: Float[ArrayLike, "*s"],
         sc = softened_charge(model.kernel, dim)
         inv = 1.0 / length  # one division per pair length, none per pair when h is a scalar
         return sc.field_factor(r2 * (inv * inv)) * inv**dim
+    if form == "capped":  # the bare factor of max(r^2, L^2) (jaxspark.field.near)
+        t = jnp.maximum(r2, length * length)
+        if dim == 2:
+            return 1.0 / t
+        y = jax.lax.rsqrt(t)
+        return y * y * y
     if dim == 3:
         if form == "plummer":
             y = jax.lax.rsqrt(r2 + length * length)
@@ -156,6 +165,9 @@ def point_potential_factor(model: PairModel, r2: Float[ArrayLike, "*s"],
         inv = 1.0 / length
         p = sc.potential(r2 * (inv * inv))
         return p * inv if dim == 3 else p - jnp.log(length)
+    if form == "capped":
+        t = jnp.maximum(r2, length * length)
+        return jax.lax.rsqrt(t) if dim == 3 else -0.5 * jnp.log(t)
     if dim == 3:
         if form == "plummer":
             return jax.lax.rsqrt(r2 + length * length)

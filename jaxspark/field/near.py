@@ -1,0 +1,268 @@
+"""Kernel-softened direct sums as a capped far sum over all pairs plus a near correction.
+
+A kernel-softened pair field F_K (point, line or ring; jaxspark.field.pair, axisym) equals the
+bare field wherever the pair is farther apart than L_ij = support x h_ij (h_ij = (h_i + h_j)/2;
+for rings: the closest approach in (r, z)). Split
+
+    E_i = C sum_j Q_j F_cap(x_i, x_j; L_ij)  +  C sum_{j near i} Q_j [F_K - F_cap](x_i, x_j)
+
+F_cap (PairModel form "capped") is the bare pair field with the squared separation capped from
+below at L^2 (3d g = max(r^2, L^2)^-3/2, 2d g = 1/max(r^2, L^2), rings d^2 -> max(d^2, L^2)):
+finite and continuous everywhere and equal to the bare field, hence to F_K, for r >= L. So the
+all-pairs sum costs what the bare sum costs, and the correction vanishes beyond the support: it
+runs over the pairs closer than L_ij only (the own ring included in axisym). Coincident particles
+give finite terms on both sides (no inf - inf); a pair near r = L contributes ~0 to the
+correction, so the split is continuous. L enters under stop_gradient: the sum does not depend on
+it (every pair it affects is in the near list), so gradients are exact.
+
+Near lists (fixed shapes, padding masked):
+- a neighbour list (jaxspark.neighbors.NeighborList: ``idx`` (2, P) int32, padding N, both orders,
+  no self pairs) whose radius covers support x h_k for every particle; its overflow flag and that
+  coverage make the ``overflow`` flag;
+- else built here: particles sorted by a cell of side support x max(h); a particle's candidates
+  are the sources in the 3^(d-1) rows of three adjacent cells, ``capacity`` slots per particle
+  (static; :func:`near_capacity` picks it from the counts when the positions are concrete).
+  More candidates than slots, or a cell grid beyond int32 keys, sets ``overflow``.
+An overflowed list is never used silently: :func:`kernel_field` then returns the all-pairs kernel
+sum (jax.lax.cond; under vmap both branches run).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..kernels import get_kernel
+from .pair import PairModel, coulomb_constant, pair_field
+
+__all__ = ["kernel_field", "near_capacity", "default_capacity", "build_candidates", "cap_lengths"]
+
+_SIDE_PAD = 1.0 + 2.0**-10  # cell side over the largest support radius (rounding margin)
+_MAX_KEYS = 2.0**30
+
+
+def cap_lengths(kernel: str, h):
+    """support x h [m]: the radius beyond which the kernel pair field is the bare one."""
+    return get_kernel(kernel).support * h
+
+
+def default_capacity(n: int, d: int) -> int:
+    """Candidate slots per particle when the positions are traced (no counts to look at)."""
+    return int(min(n, 1024 if d == 3 else 256))
+
+
+# ------------------------------------------------------------------------------------------------
+# the cell-sorted candidate list
+# ------------------------------------------------------------------------------------------------
+def _ranges(x, radius):
+    """(order, start (N, R), count (N, R), key_overflow): particles sorted by cell key; for the
+    i-th sorted particle, R = 3^(d-1) runs [start, start + count) of sorted sources covering
+    every particle within ``radius``."""
+    n, d = x.shape
+    side = jnp.maximum(radius * _SIDE_PAD, jnp.finfo(x.dtype).tiny)
+    lo = jnp.min(x, axis=0)
+    nf = jnp.floor((jnp.max(x, axis=0) - lo) / side) + 1.0
+    key_overflow = jnp.prod(jnp.minimum(nf, _MAX_KEYS)) >= _MAX_KEYS
+    ncell = jnp.clip(nf, 1.0, _MAX_KEYS).astype(jnp.int32)
+    c = jnp.clip(jnp.floor((x - lo) / side), 0.0, _MAX_KEYS).astype(jnp.int32)
+    c = jnp.minimum(c, ncell - 1)
+    stride = [jnp.int32(1)]
+    for a in range(1, d):
+        stride.append(stride[-1] * ncell[a - 1])
+    key = sum(c[:, a] * stride[a] for a in range(d))
+    order = jnp.argsort(key)
+    ks = key[order]
+    cs = c[order]
+    lo0 = jnp.maximum(cs[:, 0] - 1, 0)
+    hi0 = jnp.minimum(cs[:, 0] + 1, ncell[0] - 1)
+    starts, counts = [], []
+    offsets = [()]
+    for _ in range(1, d):
+        offsets = [o + (k,) for o in offsets for k in (-1, 0, 1)]
+    for off in offsets:
+        ok = jnp.ones((n,), bool)
+        row = jnp.zeros((n,), jnp.int32)
+        for a, da in enumerate(off, start=1):
+            ca = cs[:, a] + da
+            ok = ok & (ca >= 0) & (ca < ncell[a])
+            row = row + ca * stride[a]
+        s = jnp.searchsorted(ks, lo0 + row, side="left")
+        e = jnp.searchsorted(ks, hi0 + row, side="right")
+        starts.append(jnp.where(ok, s, 0).astype(jnp.int32))
+        counts.append(jnp.where(ok, e - s, 0).astype(jnp.int32))
+    return order, jnp.stack(starts, 1), jnp.stack(counts, 1), key_overflow
+
+
+def build_candidates(x, radius, capacity: int):
+    """(order (N,), src (N, K) int32, valid (N, K) bool, overflow () bool): sorted particle i
+    (= x[order[i]]) has candidate sources src[i, k] (sorted indices) where valid; every particle
+    within ``radius`` of it is among them unless ``overflow``. The particle itself is included."""
+    order, start, count, key_overflow = _ranges(x, radius)
+    cum = jnp.cumsum(count, axis=1)
+    total = cum[:, -1]
+    k = jnp.arange(capacity, dtype=jnp.int32)[None, :]
+    src = start[:, :1] + k
+    for r in range(start.shape[1] - 1):  # jump from the end of run r to the start of run r + 1
+        jump = start[:, r + 1] - (start[:, r] + count[:, r])
+        src = src + jnp.where(k >= cum[:, r:r + 1], jump[:, None], 0)
+    valid = k < total[:, None]
+    n = x.shape[0]
+    src = jnp.where(valid, jnp.clip(src, 0, n - 1), jnp.arange(n, dtype=jnp.int32)[:, None])
+    return order, src, valid, key_overflow | jnp.any(total > capacity)
+
+
+@jax.jit
+def _max_candidates(x, radius):
+    _, _, count, key_overflow = _ranges(x, radius)
+    return jnp.max(jnp.sum(count, axis=1)), key_overflow
+
+
+def near_capacity(positions, h, kernel: str) -> Optional[int]:
+    """Slots per particle for the candidate list of concrete ``positions`` (the largest count,
+    rounded up to a power-of-two ladder so that shapes are reused); None if traced."""
+    from .._checks import concrete
+
+    x, hv = concrete(positions), concrete(h)
+    if x is None or hv is None:
+        return None
+    radius = float(np.max(cap_lengths(kernel, hv)))
+    m, bad = _max_candidates(jnp.asarray(x), jnp.asarray(radius, jnp.asarray(x).dtype))
+    if bool(bad):
+        return None
+    m = max(int(m), 1)
+    return int(min(x.shape[0], 2 ** math.ceil(math.log2(m)) if m > 16 else 16))
+
+
+# ------------------------------------------------------------------------------------------------
+# the near correction
+# ------------------------------------------------------------------------------------------------
+def _correction(model: PairModel, tgt, src, L, Lc):
+    """[F_K - F_cap] components at ``tgt`` from unit sources at ``src`` (tuples of coordinate
+    arrays), kernel length L and cap length Lc (both broadcast)."""
+    fk = pair_field(model, tgt, src, L)
+    fc = pair_field(PairModel(model.geometry, "capped"), tgt, src, Lc)
+    return tuple(a - b for a, b in zip(fk, fc))
+
+
+def _chunks(total: int, per: int) -> int:
+    return max(1, -(-total // max(per, 1)))
+
+
+def _near_candidates(model, x, q, h, capacity, support):
+    """Near correction (N, d) and the overflow flag from the cell-sorted candidate list."""
+    n, d = x.shape
+    radius = jax.lax.stop_gradient(support * jnp.max(h))
+    order, src, valid, overflow = build_candidates(jax.lax.stop_gradient(x), radius, capacity)
+    xs, qs, hs = x[order], q[order], h[order]
+    k = src.shape[1]
+    rows = max(1, min(n, int(2.5e5 // (k * (8 if model.geometry == "axisym" else 1)))))
+    nb = _chunks(n, rows)
+    pad = nb * rows - n
+    tidx = jnp.pad(jnp.arange(n), (0, pad)).reshape(nb, rows)
+    srcb = jnp.pad(src, ((0, pad), (0, 0))).reshape(nb, rows, k)
+    valb = jnp.pad(valid, ((0, pad), (0, 0))).reshape(nb, rows, k)
+
+    def body(args):
+        ti, sj, ok = args
+        tgt = tuple(xs[ti, a][:, None] for a in range(d))
+        srcc = tuple(xs[sj, a] for a in range(d))
+        L = 0.5 * (hs[ti][:, None] + hs[sj])
+        Lc = jax.lax.stop_gradient(support * L)
+        w = jnp.where(ok, qs[sj], 0.0)
+        comps = _correction(model, tgt, srcc, L, Lc)
+        return jnp.stack([jnp.sum(c * w, axis=1) for c in comps], axis=-1)
+
+    body = jax.checkpoint(body)
+    out = jax.lax.map(body, (tidx, srcb, valb)).reshape(nb * rows, d)[:n]
+    return jnp.zeros_like(out).at[order].set(out), overflow
+
+
+def _near_pairs(model, x, q, h, idx, support):
+    """Near correction (N, d) over a (2, P) pair list (padding N), plus the own ring in axisym."""
+    n, d = x.shape
+    ti, sj = idx[0], idx[1]
+    if model.geometry == "axisym":
+        own = jnp.arange(n, dtype=ti.dtype)
+        ti, sj = jnp.concatenate([ti, own]), jnp.concatenate([sj, own])
+    ok = (ti < n) & (sj < n)
+    ti, sj = jnp.where(ok, ti, 0), jnp.where(ok, sj, 0)
+    p = ti.shape[0]
+    per = int(2.5e5 // (8 if model.geometry == "axisym" else 1))
+    nb = _chunks(p, per)
+    per = _chunks(p, nb)
+    pad = nb * per - p
+    tib, sjb, okb = (jnp.pad(a, (0, pad)).reshape(nb, per) for a in (ti, sj, ok))
+
+    def body(args):
+        a, b, m = args
+        tgt = tuple(x[a, c] for c in range(d))
+        srcc = tuple(x[b, c] for c in range(d))
+        L = 0.5 * (h[a] + h[b])
+        Lc = jax.lax.stop_gradient(support * L)
+        w = jnp.where(m, q[b], 0.0)
+        return jnp.stack([c * w for c in _correction(model, tgt, srcc, L, Lc)], axis=-1)
+
+    body = jax.checkpoint(body)
+    terms = jax.lax.map(body, (tib, sjb, okb)).reshape(nb * per, d)
+    return jax.ops.segment_sum(terms, tib.reshape(-1), num_segments=n)
+
+
+def _list_overflow(nbrs, h, support):
+    """The list's own overflow flag, or a particle whose support radius exceeds its coverage."""
+    flag = jnp.asarray(False)
+    over = getattr(nbrs, "did_buffer_overflow", None)
+    if over is not None:
+        flag = flag | over
+    cover = getattr(nbrs, "radius", None)
+    if cover is None:
+        cover = getattr(nbrs, "cutoff")
+    ok = jax.lax.stop_gradient(support * h) <= jnp.asarray(cover, h.dtype)
+    return flag | ~jnp.all(ok)
+
+
+def kernel_field(model: PairModel, positions, charges, h, *, neighbors: Any = None,
+                 capacity: Optional[int] = None, fallback: bool = True, dense=None):
+    """(E (N, d) V/m, overflow () bool): the kernel-softened field at the particles (self ring
+    included in axisym) as the capped all-pairs sum plus the near correction.
+
+    model: form "kernel"; charges (N,) C (dead particles already 0); h scalar or (N,) m.
+    neighbors: a NeighborList covering support x h (see module docstring), or None (candidate
+    list built here, ``capacity`` slots per particle: None picks it from concrete positions, else
+    :func:`default_capacity`). fallback: on overflow return ``dense()`` (the all-pairs kernel
+    sum) instead (jax.lax.cond); else return the split sum and the flag only.
+    """
+    from .direct import direct_sum
+
+    x = jnp.asarray(positions)
+    dtype = jnp.result_type(x, float)
+    x = x.astype(dtype)
+    n, d = x.shape
+    support = get_kernel(model.kernel).support
+    hv = jnp.broadcast_to(jnp.asarray(h, dtype), (n,))
+    q = jnp.asarray(charges, dtype)
+    cap = PairModel(model.geometry, "capped")
+    if jnp.ndim(h) == 0:
+        far = direct_sum(cap, x, x, q, jax.lax.stop_gradient(support * jnp.asarray(h, dtype)))
+    else:
+        hs = jax.lax.stop_gradient(support * hv)
+        far = direct_sum(cap, x, x, q, source_h=hs, target_h=hs)
+    qc = q * coulomb_constant(model.geometry)
+    if neighbors is not None:
+        idx = getattr(neighbors, "idx", neighbors)
+        near = _near_pairs(model, x, qc, hv, jnp.asarray(idx), support)
+        overflow = _list_overflow(neighbors, hv, support)
+    else:
+        k = capacity
+        if k is None:
+            k = near_capacity(x, hv, model.kernel)
+        if k is None:
+            k = default_capacity(n, d)
+        near, overflow = _near_candidates(model, x, qc, hv, int(min(k, n)), support)
+    E = far + near
+    if fallback and dense is not None:
+        E = jax.lax.cond(overflow, lambda _: dense(), lambda _: E, None)
+    return E, overflow
