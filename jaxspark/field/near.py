@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..kernels import get_kernel
-from .pair import PairModel, coulomb_constant, pair_field
+from .pair import PairModel, coulomb_constant, pair_field, point_field_factor
 
 __all__ = ["kernel_field", "near_capacity", "default_capacity", "build_candidates", "cap_lengths"]
 
@@ -166,49 +166,121 @@ def _near_candidates(model, x, q, h, capacity, support):
     srcb = jnp.pad(src, ((0, pad), (0, 0))).reshape(nb, rows, k)
     valb = jnp.pad(valid, ((0, pad), (0, 0))).reshape(nb, rows, k)
 
+    cols = [xs[:, a] for a in range(d)] + [hs, qs]
+
     def body(args):
         ti, sj, ok = args
-        tgt = tuple(xs[ti, a][:, None] for a in range(d))
-        srcc = tuple(xs[sj, a] for a in range(d))
-        L = 0.5 * (hs[ti][:, None] + hs[sj])
-        Lc = jax.lax.stop_gradient(support * L)
-        w = jnp.where(ok, qs[sj], 0.0)
-        comps = _correction(model, tgt, srcc, L, Lc)
-        return jnp.stack([jnp.sum(c * w, axis=1) for c in comps], axis=-1)
+        ga = [c[:, None] for c in _gather(cols[:d + 1], ti)]
+        gb = _gather(cols, sj)
+        w = jnp.where(ok, gb[d + 1], 0.0)
+        comps = _pair_terms(model, ga[:d], gb[:d], ga[d], gb[d], w, support)
+        return jnp.stack([jnp.sum(c, axis=1) for c in comps], axis=-1)
 
     body = jax.checkpoint(body)
     out = jax.lax.map(body, (tidx, srcb, valb)).reshape(nb * rows, d)[:n]
     return jnp.zeros_like(out).at[order].set(out), overflow
 
 
-def _near_pairs(model, x, q, h, idx, support):
-    """Near correction (N, d) over a (2, P) pair list (padding N), plus the own ring in axisym."""
-    n, d = x.shape
-    ti, sj = idx[0], idx[1]
+def _gather(cols, idx):
+    """cols[c][idx] for each column, each computed once (see axisym._materialize: XLA:CPU
+    otherwise re-runs a gather inside every consumer fusion, 3.5x slower measured)."""
+    out = [c[idx] for c in cols]
+    one = 1.0 + 0.0 * out[0]
+    return [v / one for v in out]
+
+
+def _pair_terms(model, xa, xb, ha, hb, qb, support):
+    """C Q_b [F_K - F_cap] at a from b: tuple of d component arrays."""
+    L = 0.5 * (ha + hb)
+    Lc = jax.lax.stop_gradient(support * L)
+    tgt, src = tuple(xa), tuple(xb)
     if model.geometry == "axisym":
-        own = jnp.arange(n, dtype=ti.dtype)
-        ti, sj = jnp.concatenate([ti, own]), jnp.concatenate([sj, own])
+        return tuple(c * qb for c in _correction(model, tgt, src, L, Lc))
+    dx = [t - u for t, u in zip(tgt, src)]
+    r2 = dx[0] * dx[0]
+    for c in dx[1:]:
+        r2 = r2 + c * c
+    g = point_field_factor(model, r2, L) - point_field_factor(PairModel(model.geometry, "capped"), r2, Lc)
+    gq = g * qb
+    return tuple(gq * c for c in dx)
+
+
+def _near_pairs(model, x, q, h, idx, support, sorted_rows: bool = False):
+    """Near correction (N, d) over a (2, P) pair list (padding N; row 0 the target), plus the
+    own ring in axisym. sorted_rows: row 0 is non-decreasing (a faster segment sum)."""
+    n, d = x.shape
+    cols = [x[:, c] for c in range(d)] + [h, q]
+    ti, sj = idx[0], idx[1]
     ok = (ti < n) & (sj < n)
-    ti, sj = jnp.where(ok, ti, 0), jnp.where(ok, sj, 0)
+    ti, sj = jnp.where(ok, ti, n), jnp.where(ok, sj, 0)
     p = ti.shape[0]
-    per = int(2.5e5 // (8 if model.geometry == "axisym" else 1))
-    nb = _chunks(p, per)
-    per = _chunks(p, nb)
-    pad = nb * per - p
-    tib, sjb, okb = (jnp.pad(a, (0, pad)).reshape(nb, per) for a in (ti, sj, ok))
+    per = int(2**18 // (8 if model.geometry == "axisym" else 1))
 
-    def body(args):
-        a, b, m = args
-        tgt = tuple(x[a, c] for c in range(d))
-        srcc = tuple(x[b, c] for c in range(d))
-        L = 0.5 * (h[a] + h[b])
-        Lc = jax.lax.stop_gradient(support * L)
-        w = jnp.where(m, q[b], 0.0)
-        return jnp.stack([c * w for c in _correction(model, tgt, srcc, L, Lc)], axis=-1)
+    def chunk(a, b):
+        ga = _gather(cols[:d + 1], jnp.minimum(a, n - 1))
+        gb = _gather(cols, b)
+        qb = jnp.where(a < n, gb[d + 1], 0.0)
+        terms = _pair_terms(model, ga[:d], gb[:d], ga[d], gb[d], qb, support)
+        return [jax.ops.segment_sum(t, a, num_segments=n + 1, indices_are_sorted=sorted_rows)[:n]
+                for t in terms]
 
-    body = jax.checkpoint(body)
-    terms = jax.lax.map(body, (tib, sjb, okb)).reshape(nb * per, d)
-    return jax.ops.segment_sum(terms, tib.reshape(-1), num_segments=n)
+    if p <= per:
+        out = jnp.stack(chunk(ti, sj), axis=1)
+    else:  # chunks of pairs, each rematerialised in reverse mode, summed in a scan
+        nb = _chunks(p, per)
+        per = _chunks(p, nb)
+        pad = nb * per - p
+        tib = jnp.pad(ti, (0, pad), constant_values=n).reshape(nb, per)
+        sjb = jnp.pad(sj, (0, pad)).reshape(nb, per)
+        step = jax.checkpoint(lambda acc, ab: (acc + jnp.stack(chunk(*ab), axis=1), None))
+        out = jax.lax.scan(step, jnp.zeros((n, d), x.dtype), (tib, sjb))[0]
+    if model.geometry == "axisym":  # the own ring (no self pairs in the list)
+        xs = [x[:, c] for c in range(d)]
+        out = out + jnp.stack(_pair_terms(model, xs, xs, h, h, q, support), axis=1)
+    return out
+
+
+def _host_pairs(x, radius, capacity):
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(x, np.float64)
+    n = x.shape[0]
+    p = cKDTree(x).query_pairs(float(radius), output_type="ndarray")
+    k = np.concatenate([p[:, 0], p[:, 1]])
+    j = np.concatenate([p[:, 1], p[:, 0]])
+    order = np.argsort(k.astype(np.uint16) if n <= 65536 else k, kind="stable")  # radix sort
+    idx = np.full((2, capacity), n, np.int32)
+    m = min(k.size, capacity)
+    idx[0, :m] = k[order][:m]
+    idx[1, :m] = j[order][:m]
+    return idx, np.int32(k.size)
+
+
+def kdtree_pairs(x, radius, capacity: int):
+    """((2, capacity) int32 pairs closer than ``radius`` (both orders, sorted by row 0, padding
+    N), count () int32) by scipy's cKDTree on the host (jax.pure_callback; jit / vmap safe)."""
+    out = (jax.ShapeDtypeStruct((2, capacity), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32))
+    fn = lambda xx, rr: _host_pairs(xx, rr, capacity)  # noqa: E731
+    return jax.pure_callback(fn, out, jax.lax.stop_gradient(x), jax.lax.stop_gradient(radius),
+                             vmap_method="sequential")
+
+
+def pair_capacity(positions, h, kernel: str) -> Optional[int]:
+    """Pair slots for :func:`kdtree_pairs` of concrete ``positions`` (the count, rounded up on
+    a 2^(1/4) ladder so that shapes are reused, at least 64); None if traced."""
+    from .._checks import concrete
+
+    x, hv = concrete(positions), concrete(h)
+    if x is None or hv is None:
+        return None
+    radius = float(np.max(cap_lengths(kernel, hv)))
+    _, m = _host_pairs(x, radius, 0)
+    return int(math.ceil(2.0 ** (math.ceil(4.0 * math.log2(max(int(m), 64)) - 1e-9) / 4.0)))
+
+
+def default_pair_capacity(n: int, d: int) -> int:
+    """Pair slots when the positions are traced: 128 per particle (3d), 64 (2d / axisym)."""
+    return int(max(64, min(n * (n - 1), n * (128 if d == 3 else 64))))
 
 
 def _list_overflow(nbrs, h, support):
@@ -255,12 +327,14 @@ def kernel_field(model: PairModel, positions, charges, h, *, neighbors: Any = No
         idx = getattr(neighbors, "idx", neighbors)
         near = _near_pairs(model, x, qc, hv, jnp.asarray(idx), support)
         overflow = _list_overflow(neighbors, hv, support)
-    else:
-        k = capacity
-        if k is None:
-            k = near_capacity(x, hv, model.kernel)
-        if k is None:
-            k = default_capacity(n, d)
+    elif jax.default_backend() == "cpu":  # exact pairs from a host k-d tree
+        k = capacity or pair_capacity(x, hv, model.kernel) or default_pair_capacity(n, d)
+        radius = support * jnp.max(hv)
+        idx, count = kdtree_pairs(x, radius, int(k))
+        near = _near_pairs(model, x, qc, hv, idx, support, sorted_rows=True)
+        overflow = count > k
+    else:  # cell-sorted candidates, all on the device
+        k = capacity or near_capacity(x, hv, model.kernel) or default_capacity(n, d)
         near, overflow = _near_candidates(model, x, qc, hv, int(min(k, n)), support)
     E = far + near
     if fallback and dense is not None:
