@@ -275,8 +275,9 @@ def self_field_arguments(scene: Scene, state: State) -> dict:
                 h=state.h if kernel is not None else None, mask=state.alive)
 
 
-def _self_field(scene: Scene, state: State, params):
-    """(E (N, d) V/m, tree-overflow flag) of the particles' own field."""
+def _self_field(scene: Scene, state: State, params, nbrs=None):
+    """(E (N, d) V/m, tree-overflow flag) of the particles' own field (an SPH-kernel direct sum
+    takes its near pairs from ``nbrs`` when the list covers the field kernel's support)."""
     from .field import electric_field
 
     method = field_method(scene, state.positions.shape[0])
@@ -292,6 +293,13 @@ def _self_field(scene: Scene, state: State, params):
         E, info = tree_electric_field(**kw, theta=scene.solver.theta,
                                       capacity=scene.solver.tree_capacity, return_info=True)
         return E, info.overflow
+    from .kernels import SOFTENED_KERNELS, get_kernel
+
+    if nbrs is not None and kw["kernel"] in SOFTENED_KERNELS and (
+            get_kernel(kw["kernel"]).support <= get_kernel(scene.solver.sph_kernel).support):
+        from .field.near import listed_kernel_field  # the list's overflow: checked by run.py
+
+        return listed_kernel_field(**kw, neighbors=nbrs), jnp.asarray(False)
     return electric_field(**kw, method="direct"), jnp.asarray(False)
 
 
@@ -345,7 +353,7 @@ def environment(scene: Scene, state: State, params, nbrs, pairs=None) -> Env:
     if scene.space_charge or scene.uses_mesh:
         # named so a checkpointed rollout can keep it (policy SAVE_FIELD) instead of
         # recomputing the O(n^2) sum when it rematerialises the step in the backward pass
-        E_self, field_overflow = _self_field(scene, state, params)
+        E_self, field_overflow = _self_field(scene, state, params, nbrs)
         E = E + checkpoint_name(E_self, "self_field")
     ext = _external_field(scene, params)
     if ext is not None:

@@ -235,7 +235,7 @@ def electric_field(
     if model.form == "kernel":  # capped all-pairs sum + near correction (jaxspark.field.near)
         from .near import kernel_field
 
-        return kernel_field(model, positions, q, h, neighbors=neighbors, dense=dense)[0]
+        return kernel_field(model, positions, q, h, neighbors=neighbors)[0]
     return dense()
 
 

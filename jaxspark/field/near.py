@@ -214,7 +214,7 @@ def _near_pairs(model, x, q, h, idx, support, sorted_rows: bool = False):
     ok = (ti < n) & (sj < n)
     ti, sj = jnp.where(ok, ti, n), jnp.where(ok, sj, 0)
     p = ti.shape[0]
-    per = int(2**18 // (8 if model.geometry == "axisym" else 1))
+    per = int(2**15 // (8 if model.geometry == "axisym" else 1))
 
     def chunk(a, b):
         ga = _gather(cols[:d + 1], jnp.minimum(a, n - 1))
@@ -296,47 +296,81 @@ def _list_overflow(nbrs, h, support):
     return flag | ~jnp.all(ok)
 
 
+def _all_pairs(model, x, q, h, scalar_h: bool):
+    from .direct import direct_sum
+
+    if scalar_h:
+        return direct_sum(model, x, x, q, h[0])
+    return direct_sum(model, x, x, q, source_h=h, target_h=h)
+
+
+def _split(model, x, q, hv, nbrs, *, scalar_h: bool, capacity: int, host: bool, fallback: bool):
+    n, d = x.shape
+    support = float(get_kernel(model.kernel).support)
+    cap = PairModel(model.geometry, "capped")
+    lc = jax.lax.stop_gradient(support * hv)
+    far = _all_pairs(cap, x, q, lc, scalar_h)
+    qc = q * coulomb_constant(model.geometry)
+    if nbrs is not None:
+        near = _near_pairs(model, x, qc, hv, getattr(nbrs, "idx", nbrs), support)
+        overflow = _list_overflow(nbrs, hv, support)
+    elif host:
+        idx, count = kdtree_pairs(x, support * jnp.max(hv), capacity)
+        near = _near_pairs(model, x, qc, hv, idx, support, sorted_rows=True)
+        overflow = count > capacity
+    else:
+        near, overflow = _near_candidates(model, x, qc, hv, capacity, support)
+    E = far + near
+    if fallback:
+        E = jax.lax.cond(overflow, lambda: _all_pairs(model, x, q, hv, scalar_h), lambda: E)
+    return E, overflow
+
+
+_split_jit = jax.jit(_split, static_argnames=("model", "scalar_h", "capacity", "host", "fallback"))
+
+
 def kernel_field(model: PairModel, positions, charges, h, *, neighbors: Any = None,
-                 capacity: Optional[int] = None, fallback: bool = True, dense=None):
-    """(E (N, d) V/m, overflow () bool): the kernel-softened field at the particles (self ring
+                 capacity: Optional[int] = None, fallback: bool = True):
+    """(E (N, d) V/m, overflow () bool): the kernel-softened field at the particles (own ring
     included in axisym) as the capped all-pairs sum plus the near correction.
 
     model: form "kernel"; charges (N,) C (dead particles already 0); h scalar or (N,) m.
-    neighbors: a NeighborList covering support x h (see module docstring), or None (candidate
-    list built here, ``capacity`` slots per particle: None picks it from concrete positions, else
-    :func:`default_capacity`). fallback: on overflow return ``dense()`` (the all-pairs kernel
-    sum) instead (jax.lax.cond); else return the split sum and the flag only.
+    neighbors: a NeighborList covering support x h (see module docstring), or None: a list is
+    built here, on CPU exact pairs from a host k-d tree (``capacity`` pair slots), elsewhere
+    cell candidates (``capacity`` slots per particle); capacity None: from the counts when the
+    positions are concrete, else :func:`default_pair_capacity` / :func:`default_capacity`.
+    fallback: on overflow return the all-pairs kernel sum instead (jax.lax.cond; under vmap both
+    branches run); else the split sum and the flag only.
     """
-    from .direct import direct_sum
-
     x = jnp.asarray(positions)
     dtype = jnp.result_type(x, float)
     x = x.astype(dtype)
     n, d = x.shape
-    support = get_kernel(model.kernel).support
     hv = jnp.broadcast_to(jnp.asarray(h, dtype), (n,))
     q = jnp.asarray(charges, dtype)
-    cap = PairModel(model.geometry, "capped")
-    if jnp.ndim(h) == 0:
-        far = direct_sum(cap, x, x, q, jax.lax.stop_gradient(support * jnp.asarray(h, dtype)))
-    else:
-        hs = jax.lax.stop_gradient(support * hv)
-        far = direct_sum(cap, x, x, q, source_h=hs, target_h=hs)
-    qc = q * coulomb_constant(model.geometry)
-    if neighbors is not None:
-        idx = getattr(neighbors, "idx", neighbors)
-        near = _near_pairs(model, x, qc, hv, jnp.asarray(idx), support)
-        overflow = _list_overflow(neighbors, hv, support)
-    elif jax.default_backend() == "cpu":  # exact pairs from a host k-d tree
-        k = capacity or pair_capacity(x, hv, model.kernel) or default_pair_capacity(n, d)
-        radius = support * jnp.max(hv)
-        idx, count = kdtree_pairs(x, radius, int(k))
-        near = _near_pairs(model, x, qc, hv, idx, support, sorted_rows=True)
-        overflow = count > k
-    else:  # cell-sorted candidates, all on the device
-        k = capacity or near_capacity(x, hv, model.kernel) or default_capacity(n, d)
-        near, overflow = _near_candidates(model, x, qc, hv, int(min(k, n)), support)
-    E = far + near
-    if fallback and dense is not None:
-        E = jax.lax.cond(overflow, lambda _: dense(), lambda _: E, None)
-    return E, overflow
+    host = neighbors is None and jax.default_backend() == "cpu"
+    k = 0
+    if neighbors is None:
+        if host:
+            k = capacity or pair_capacity(x, hv, model.kernel) or default_pair_capacity(n, d)
+        else:
+            k = capacity or near_capacity(x, hv, model.kernel) or default_capacity(n, d)
+            k = min(int(k), n)
+    return _split_jit(model, x, q, hv, neighbors, scalar_h=jnp.ndim(h) == 0, capacity=int(k),
+                      host=host, fallback=bool(fallback))
+
+
+def listed_kernel_field(positions, charges, *, geometry: str, kernel: str, h, neighbors,
+                        mask=None, softening=0.0):
+    """The SPH-kernel field at the particles over a neighbour list, without the all-pairs
+    fallback: for a caller that checks the list's overflow itself (the step: jaxspark.run
+    recomputes a chunk whose list overflowed). Arguments as ``electric_field`` (direct)."""
+    from ._inputs import check_common, masked
+    from .pair import resolve_pair_model
+
+    check_common(positions, charges, geometry, softening, kernel, h, mask, "direct", 0.5)
+    model = resolve_pair_model(geometry, softening, kernel)
+    if model.form != "kernel":
+        raise ValueError(f"kernel: {kernel!r} is not an SPH kernel (the near split needs one)")
+    return kernel_field(model, positions, masked(charges, mask), h, neighbors=neighbors,
+                        fallback=False)[0]
