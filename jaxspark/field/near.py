@@ -292,7 +292,9 @@ def _list_overflow(nbrs, h, support):
     cover = getattr(nbrs, "radius", None)
     if cover is None:
         cover = getattr(nbrs, "cutoff")
-    ok = jax.lax.stop_gradient(support * h) <= jnp.asarray(cover, h.dtype)
+    cover = jnp.asarray(cover, h.dtype)
+    # R_k = 0: a particle the list leaves out (dead); it gets the far part only
+    ok = (jax.lax.stop_gradient(support * h) <= cover) | (cover <= 0)
     return flag | ~jnp.all(ok)
 
 
