@@ -124,8 +124,68 @@ def make_custom_vjp_field(jax, jnp, model, length, block):
     return field
 
 
+def _split_section(jax, jnp, quick=False, reps=5):
+    """Kernel sums split into a capped all-pairs sum + near correction (jaxspark.field.near)
+    against the all-pairs kernel sum and bare Coulomb, interleaved in one loop (process CPU
+    time, so that other jobs on the shared cores count less): 3d N = 1e4 float32 / float64
+    (list from the host k-d tree, or a given neighbour list as the step passes), and axisym
+    N = 1000 forward and gradient (h = 1.3 x the (r, z) spacing, and the legacy 3-D h)."""
+    import time
+
+    from jaxspark import neighbors
+    from jaxspark.field import direct, near
+    from jaxspark.field.pair import PairModel
+
+    def run(fns, args):
+        for k, f in fns.items():
+            jax.block_until_ready(f(*args[k]))
+        t = {k: [] for k in fns}
+        for _ in range(reps):
+            for k, f in fns.items():
+                c0 = time.process_time()
+                jax.block_until_ready(f(*args[k]))
+                t[k].append(time.process_time() - c0)
+        return {k: float(np.median(v)) for k, v in t.items()}
+
+    out = []
+    cases = [("3d", 2000 if quick else 10000, dt, None) for dt in ("float32", "float64")]
+    cases += [("axisym", 1000, "float32", hs) for hs in ("rz_spacing", "legacy_3d")]
+    for geometry, n, dtn, hs in cases:
+        dt = getattr(jnp, dtn)
+        d = 3 if geometry == "3d" else 2
+        rng = np.random.default_rng(0)
+        x = rng.uniform(0.0, 1.0, (n, d))
+        if geometry == "axisym":
+            x[:, 0] *= 0.5
+        h = 1.3 * (1.0 / n) ** (1.0 / 3.0) if hs != "rz_spacing" else 1.3 * np.sqrt(0.5 / n)
+        x = jnp.asarray(x, dt)
+        q = jnp.asarray(rng.uniform(-1.0, 1.0, n) * 1e-12, dt)
+        m = PairModel(geometry, "kernel", "cubic")
+        nb = neighbors.allocate(np.asarray(x, np.float64), 2.0 * h, geometry=geometry, skin=0.0,
+                                backend="kdtree")
+        cap = near.pair_capacity(x, h, "cubic")
+        fns = {"coulomb": lambda x, q, nb: direct.direct_sum(PairModel(geometry, "coulomb"), x, x, q),
+               "kernel_all_pairs": lambda x, q, nb: direct.direct_sum(m, x, x, q, h),
+               "kernel_split_kdtree": lambda x, q, nb: near.kernel_field(m, x, q, h, capacity=cap)[0],
+               "kernel_split_neighbors": lambda x, q, nb: near.kernel_field(m, x, q, h, neighbors=nb)[0]}
+        if geometry == "axisym":
+            fns.pop("coulomb")
+            for k in list(fns):
+                f = fns[k]
+                fns[k + "_grad"] = jax.grad(lambda x, q, nb, f=f: jnp.sum(f(x, q, nb) ** 2) * 1e-6, (0, 1))
+        fns = {k: jax.jit(f) for k, f in fns.items()}
+        t = run(fns, {k: (x, q, nb) for k in fns})
+        row = {"geometry": geometry, "n": n, "dtype": dtn, "h": h, "h_choice": hs or "3d_spacing",
+               "near_pairs": int(cap), "cpu_s": t}
+        if geometry == "3d":
+            row["throughput_vs_coulomb"] = {k: t["coulomb"] / v for k, v in t.items()}
+        print(row, flush=True)
+        out.append(row)
+    return out
+
+
 def main(argv=None):
-    ap = B.parser(__doc__, OUT, sections="timings,accuracy,gradient,blocks")
+    ap = B.parser(__doc__, OUT, sections="timings,accuracy,gradient,blocks,split")
     args = ap.parse_args(argv)
     sections = set(args.sections.split(","))
 
@@ -138,7 +198,7 @@ def main(argv=None):
     from jaxspark.field.pair import resolve_pair_model
 
     res = {}
-    if sections != {"timings", "accuracy", "gradient", "blocks"}:
+    if sections != {"timings", "accuracy", "gradient", "blocks", "split"}:
         res = B.load_json(args.out)
     m = B.machine()
     m["load_average_start"] = m["load_average"]
@@ -265,6 +325,10 @@ def _blocks_and_targets(jax, jnp, direct, resolve_pair_model, res, args, section
             print(f"block {b:4d}: {tmed:.3f} s {1e8 / tmed / 1e9:.3f} G pairs/s", flush=True)
         res["block_sweep_3d_float32_n1e4_cubic"] = sweep
         res["block_sweep_load_average"] = os.getloadavg()
+
+    if "split" in sections:
+        res["kernel_split"] = _split_section(jax, jnp, quick=args.quick)
+        res["kernel_split_note"] = (_split_section.__doc__ or "") + " Process CPU seconds, median."
 
     rows = res.get("timings", [])
     t32 = [r for r in rows if r["geometry"] == "3d" and r["dtype"] == "float32" and r["n"] == 10000 and r["softening"] == "cubic"]
