@@ -52,7 +52,9 @@ def _flops_per_pair(jax, jnp, direct, model, d, dtype, length):
     n = 256
     x = jnp.ones((d, n), dtype)
     q = jnp.ones((n,), dtype)
-    c = direct._direct_core_jit.lower(
+    from jaxspark.field import blocked
+
+    c = blocked._direct_core_jit.lower(
         x, x, q, jnp.asarray(length, dtype), None, None, model=model, kind="field",
         exclude_self=False, block=n, checkpoint=True,
     ).compile()

@@ -299,7 +299,7 @@ def _list_overflow(nbrs, h, support):
 
 
 def _all_pairs(model, x, q, h, scalar_h: bool):
-    from .direct import direct_sum
+    from .blocked import direct_sum
 
     if scalar_h:
         return direct_sum(model, x, x, q, h[0])
