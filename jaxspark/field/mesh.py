@@ -31,6 +31,7 @@ through. Arbitrary points (``field_at`` without ``target_h``) use bilinear inter
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -258,6 +259,33 @@ def stencil_width(layout: MeshLayout, support_radius: float) -> tuple:
 RING_QUADRATURE = 6  # Gauss-Legendre points of the azimuthal ring average (K within ~3e-4)
 
 
+def _sin_quadrant(t):
+    """sin t for t in [0, pi/2]: odd Taylor polynomial, truncation below the dtype's round-off
+    (polynomial arithmetic vectorises; XLA's general sin does a range reduction per element)."""
+    nt = 12 if t.dtype == jnp.float64 else 7
+    coefs = [(-1.0) ** k / math.factorial(2 * k + 1) for k in range(nt)]
+    t2 = t * t
+    v = jnp.full_like(t, coefs[-1])
+    for c in reversed(coefs[:-1]):
+        v = v * t2 + c
+    return v * t
+
+
+def _arcsin_unit(u):
+    """arcsin u for u in [0, 1): arctan(u / sqrt(1 - u^2)) with three half-angle reductions
+    (tan(t/8) <= tan(pi/16)) and the arctan series (round-off accuracy, cheap vector ops)."""
+    nt = 12 if u.dtype == jnp.float64 else 6
+    x = u / (1.0 + jnp.sqrt((1.0 - u) * (1.0 + u)))  # tan(t/2)
+    x = x / (1.0 + jnp.sqrt(1.0 + x * x))  # tan(t/4)
+    x = x / (1.0 + jnp.sqrt(1.0 + x * x))  # tan(t/8)
+    x2 = x * x
+    coefs = [(-1.0) ** k / (2 * k + 1) for k in range(nt)]
+    v = jnp.full_like(x, coefs[-1])
+    for c in reversed(coefs[:-1]):
+        v = v * x2 + c
+    return 8.0 * x * v
+
+
 def ring_kernel(kernel, r, dz, a, h, n_quad: int = RING_QUADRATURE):
     """Azimuthal averages of the 3-D kernel over a ring of radius a, seen from (r, dz):
 
@@ -268,7 +296,25 @@ def ring_kernel(kernel, r, dz, a, h, n_quad: int = RING_QUADRATURE):
     the 3-D kernel at a = 0); Kc weights E_r (the radial field averaged over the smeared point
     at phi = 0). Gauss-Legendre in t = phi/2 on [0, t_max], t_max where rho reaches the
     support (finite gradients: the integrand vanishes smoothly there)."""
-    k = get_kernel(kernel)
+    dtype = jnp.result_type(r, dz, a, h, float)
+    args = tuple(jnp.asarray(x, dtype) for x in (r, dz, a, h))
+    return _ring_kernel(get_kernel(kernel).name, int(n_quad), *args)
+
+
+def _cos_quadrant(t):
+    """cos t for t in [0, pi/2]: even Taylor polynomial (truncation below round-off)."""
+    nt = 12 if t.dtype == jnp.float64 else 8
+    coefs = [(-1.0) ** k / math.factorial(2 * k) for k in range(nt)]
+    t2 = t * t
+    v = jnp.full_like(t, coefs[-1])
+    for c in reversed(coefs[:-1]):
+        v = v * t2 + c
+    return v
+
+
+def _ring_setup(k, r, dz, a, h):
+    """The quadrature's per-point constants: d2 = (r - a)^2 + dz^2, P = 4 a r, the support test,
+    u2 = (rs^2 - d2) / P (2 where unused), full (the whole ring inside the support), tmax."""
     rs = k.support * h
     d2 = (r - a) ** 2 + dz**2
     four_ar = 4.0 * a * r
@@ -278,82 +324,157 @@ def ring_kernel(kernel, r, dz, a, h, n_quad: int = RING_QUADRATURE):
     u2 = jnp.where(inside & pos, room / jnp.where(pos, four_ar, 1.0), 2.0)
     full = u2 >= 1.0
     u = jnp.sqrt(jnp.where(full, 0.25, u2))
-    tmax = jnp.where(full, 0.5 * math.pi, jnp.arcsin(jnp.where(full, 0.5, u)))
+    tmax = jnp.where(full, 0.5 * math.pi, _arcsin_unit(jnp.where(full, 0.5, u)))
+    return d2, four_ar, inside, u2, full, u, tmax
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _ring_kernel(kname, n_quad, r, dz, a, h):
+    k = get_kernel(kname)
+    d2, four_ar, inside, _, _, _, tmax = _ring_setup(k, r, dz, a, h)
+    inv_h2 = 1.0 / (h * h)
     x, w = np.polynomial.legendre.leggauss(n_quad)
+    f0 = k.f(jnp.zeros((), d2.dtype), 3)
     kk = jnp.zeros_like(d2)
     kc = jnp.zeros_like(d2)
     for xi, wi in zip(x, w):
-        t = tmax * (0.5 * (xi + 1.0))
-        st = jnp.sin(t)
-        rho2 = d2 + four_ar * st * st
-        q2 = rho2 / (h * h)
+        st = _sin_quadrant(tmax * (0.5 * (xi + 1.0)))
+        s2 = st * st
+        q2 = (d2 + four_ar * s2) * inv_h2
         qq = jnp.sqrt(jnp.where(q2 > 0, q2, 1.0))
-        wk = jnp.where(q2 > 0, k.f(qq, 3), k.f(jnp.zeros_like(qq), 3)) * (wi * 0.5)
+        wk = jnp.where(q2 > 0, k.f(qq, 3), f0) * (wi * 0.5)
         kk = kk + wk
-        kc = kc + wk * (1.0 - 2.0 * st * st)
+        kc = kc + wk * (1.0 - 2.0 * s2)
     scale = jnp.where(inside, tmax * (2.0 / math.pi), 0.0) * (k.sigma[2] / h**3)
     return kk * scale, kc * scale
 
 
+@_ring_kernel.defjvp
+def _ring_kernel_jvp(kname, n_quad, primals, tangents):
+    """Exact derivative of the discrete quadrature (nodes t_j = c_j tmax move with tmax), one
+    pass beside the values: reverse mode then only transposes products with these partials,
+    instead of differentiating every quadrature operation."""
+    r, dz, a, h = primals
+    dr, ddz, da, dh = tangents
+    k = get_kernel(kname)
+    d2, four_ar, inside, u2, full, u, tmax = _ring_setup(k, r, dz, a, h)
+    inv_h2 = 1.0 / (h * h)
+    # tangents of the setup: d2, P = 4 a r, tmax (zero where the whole ring is inside, or unused)
+    dd2 = 2.0 * (r - a) * (dr - da) + 2.0 * dz * ddz
+    dp = 4.0 * (a * dr + r * da)
+    droom = 2.0 * k.support**2 * h * dh - dd2
+    live = inside & ~full
+    den = jnp.where(live, 2.0 * u * jnp.sqrt(jnp.where(live, 1.0 - u2, 1.0)) * four_ar, 1.0)
+    dtmax = jnp.where(live, (droom - u2 * dp) / den, 0.0)
+    x, w = np.polynomial.legendre.leggauss(n_quad)
+    f0 = k.f(jnp.zeros((), d2.dtype), 3)
+    kk = jnp.zeros_like(d2)
+    kc = jnp.zeros_like(d2)
+    dkk = jnp.zeros_like(d2)
+    dkc = jnp.zeros_like(d2)
+    for xi, wi in zip(x, w):
+        c = 0.5 * (xi + 1.0)
+        t = tmax * c
+        st = _sin_quadrant(t)
+        s2 = st * st
+        q2 = (d2 + four_ar * s2) * inv_h2
+        nz = q2 > 0
+        qq = jnp.sqrt(jnp.where(nz, q2, 1.0))
+        wk = jnp.where(nz, k.f(qq, 3), f0) * (wi * 0.5)
+        g = jnp.where(nz, k.df(qq, 3) / (2.0 * qq), 0.0) * (wi * 0.5)  # d wk / d q2
+        ds2 = 2.0 * st * _cos_quadrant(t) * c * dtmax  # d sin^2(t_j)
+        dq2 = (dd2 + s2 * dp + four_ar * ds2) * inv_h2 - 2.0 * q2 * dh / h
+        m = 1.0 - 2.0 * s2
+        kk = kk + wk
+        kc = kc + wk * m
+        dkk = dkk + g * dq2
+        dkc = dkc + g * dq2 * m - 2.0 * wk * ds2
+    norm = k.sigma[2] / h**3
+    scale = jnp.where(inside, tmax * (2.0 / math.pi), 0.0) * norm
+    dscale = jnp.where(inside, (2.0 / math.pi) * norm * (dtmax - 3.0 * tmax * dh / h), 0.0)
+    return (kk * scale, kc * scale), (dkk * scale + kk * dscale, dkc * scale + kc * dscale)
+
+
+def _rows(x, n: int):
+    """x (M,) repeated as n rows (n, M). Explicit stacking rather than broadcasting, so that
+    reverse mode sums the n cotangent rows elementwise (XLA's CPU reduction over a leading
+    axis is far slower than the adds)."""
+    return jnp.stack([x] * n)
+
+
+def _sum_rows(x):
+    """sum over the leading axis of x (S, M) as unrolled row adds (M,) (see ``_rows``)."""
+    acc = x[0]
+    for i in range(1, x.shape[0]):
+        acc = acc + x[i]
+    return acc
+
+
 def stencil_weights(points, layout: MeshLayout, widths, h, kernel, bilinear: bool):
-    """Per point: flat indices (M, w0 w1), weights (M, w0 w1) summing to 1, the E0 weights (the
-    ring's E_r average in axisym, else the same weights), and the mirror sign arrays (charge,
-    E0, E1, phi sign, phi offset), each (M, w0 w1)."""
+    """Per point, stencil-major (S = w0 w1 rows, row s = (s // w1, s % w1); M points, the
+    contiguous axis, so the kernel arithmetic vectorises over points): flat mesh indices
+    (S, M), weights (S, M) summing to 1 over S, the E0 weights (the ring's E_r average in
+    axisym, else the same weights), and the mirror sign arrays (charge, E0, E1, phi sign,
+    phi offset), each (S, M)."""
     (lo0, _), (lo1, _) = layout.boundary.box
     d0, d1 = layout.spacing
     n0, n1 = layout.mesh
     w0, w1 = widths
+    ns = w0 * w1
     dtype = points.dtype
     u0 = (points[:, 0] - lo0) / d0 - 0.5
     u1 = (points[:, 1] - lo1) / d1
     b0 = jnp.floor(jax.lax.stop_gradient(u0)).astype(jnp.int32) - w0 // 2 + 1
     b1 = jnp.floor(jax.lax.stop_gradient(u1)).astype(jnp.int32) - w1 // 2 + 1
-    i0 = b0[:, None] + jnp.arange(w0, dtype=jnp.int32)[None, :]  # (M, w0)
-    i1 = b1[:, None] + jnp.arange(w1, dtype=jnp.int32)[None, :]  # (M, w1)
-    s0 = i0.astype(dtype) - u0[:, None]  # offsets in cells (x_i - p) / d
-    s1 = i1.astype(dtype) - u1[:, None]
+    i0 = jnp.arange(w0, dtype=jnp.int32)[:, None] + b0[None, :]  # (w0, M)
+    i1 = jnp.arange(w1, dtype=jnp.int32)[:, None] + b1[None, :]  # (w1, M)
+    s0 = i0.astype(dtype) - _rows(u0, w0)  # offsets in cells (x_i - p) / d
+    s1 = i1.astype(dtype) - _rows(u1, w1)
     axis_drop = (not bilinear) and layout.geometry == "axisym"
+    hh = _rows(h, ns) if jnp.ndim(h) else h
     if bilinear:
         a0 = jnp.maximum(1.0 - jnp.abs(s0), 0.0)
         a1 = jnp.maximum(1.0 - jnp.abs(s1), 0.0)
-        w = a0[:, :, None] * a1[:, None, :]
+        w = jnp.repeat(a0, w1, axis=0) * jnp.concatenate([a1] * w0)
         wr = w
     elif layout.geometry == "axisym":
-        r = ((i0.astype(dtype) + 0.5) * d0 + lo0)[:, :, None]  # cell centres (r < 0 dropped below)
-        dz = (s1 * d1)[:, None, :]
-        a = points[:, 0][:, None, None]
-        hh = jnp.reshape(h, (-1, 1, 1)) if jnp.ndim(h) else h
+        r = jnp.repeat((i0.astype(dtype) + 0.5) * d0 + lo0, w1, axis=0)  # cell centres (r < 0 dropped)
+        dz = jnp.concatenate([s1 * d1] * w0)
+        a = _rows(points[:, 0], ns)
         rpos = jnp.maximum(r, 0.0)
         kk, kc = ring_kernel(kernel, rpos, dz, a, hh)
         keep = (r > 0).astype(dtype)
         # materialise the quadrature once (XLA would otherwise re-fuse it into every consumer)
         kk, kc = jax.lax.optimization_barrier((kk * rpos * keep, kc * rpos * keep))
-        inv = 1.0 / jnp.sum(kk, axis=(1, 2), keepdims=True)
+        inv = _rows(1.0 / _sum_rows(kk), ns)
         w, wr = jax.lax.optimization_barrier((kk * inv, kc * inv))
     else:
         k = get_kernel(kernel)
-        dx0 = (s0 * d0)[:, :, None]
-        dx1 = (s1 * d1)[:, None, :]
-        hh = jnp.reshape(h, (-1, 1, 1)) if jnp.ndim(h) else h
+        dx0 = jnp.repeat(s0 * d0, w1, axis=0)
+        dx1 = jnp.concatenate([s1 * d1] * w0)
         rho2 = (dx0 * dx0 + dx1 * dx1) / (hh * hh)
         qd = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1.0))
         qd = jnp.where(rho2 > 0, qd, 0.0)
         fk = jax.lax.optimization_barrier(k.f(qd, 2))
-        w = jax.lax.optimization_barrier(fk / jnp.sum(fk, axis=(1, 2), keepdims=True))
+        w = jax.lax.optimization_barrier(fk * _rows(1.0 / _sum_rows(fk), ns))
         wr = w
     side0 = layout.boundary.axis_sides(0)
     side1 = layout.boundary.axis_sides(1)
     m0 = _mirror(i0, n0, side0[0], side0[1], centred=True, drop_axis=axis_drop)
     m1 = _mirror(i1, n1, side1[0], side1[1], centred=False)
-    shape = (points.shape[0], w0 * w1)
-    flat = (m0[0][:, :, None] * (n1 + 1) + m1[0][:, None, :]).reshape(shape)
-    qsign = (m0[1][:, :, None] * m1[1][:, None, :]).reshape(shape)
-    e0sign = (m0[2][:, :, None] * m1[3][:, None, :]).reshape(shape)
-    e1sign = (m0[3][:, :, None] * m1[2][:, None, :]).reshape(shape)
+    shape = (w0 * w1, points.shape[0])
+
+    def outer(x0, x1):
+        return (x0[:, None, :] * x1[None, :, :]).reshape(shape)
+
+    flat = (m0[0][:, None, :] * (n1 + 1) + m1[0][None, :, :]).reshape(shape)
+    qsign = outer(m0[1], m1[1])
+    e0sign = outer(m0[2], m1[3])
+    e1sign = outer(m0[3], m1[2])
     # phi_image = s0 (s1 phi + o1) + o0
-    psign = (m0[4][:, :, None] * m1[4][:, None, :]).reshape(shape)
-    poff = (m0[4][:, :, None] * m1[5][:, None, :] + m0[5][:, :, None]).reshape(shape)
-    return flat, w.reshape(shape), wr.reshape(shape), qsign, e0sign, e1sign, psign, poff
+    psign = outer(m0[4], m1[4])
+    poff = (m0[4][:, None, :] * m1[5][None, :, :] + m0[5][:, None, :]).reshape(shape)
+    return flat, w, wr, qsign, e0sign, e1sign, psign, poff
 
 
 def deposit_values(points, values, h, layout, widths, kernel, stencil=None):
@@ -362,8 +483,8 @@ def deposit_values(points, values, h, layout, widths, kernel, stencil=None):
     st = stencil_weights(points, layout, widths, h, kernel, bilinear=False) if stencil is None else stencil
     flat, w, _, qs = st[:4]
     n = layout.shape[0] * layout.shape[1]
-    amt = (values[:, None] * w * qs).reshape(-1)
-    cells = jnp.zeros((n,), amt.dtype).at[flat.reshape(-1)].add(amt).reshape(layout.shape)
+    amt = (_rows(values, w.shape[0]) * w * qs).reshape(-1)
+    cells = jnp.zeros((n,), amt.dtype).at[flat.reshape(-1)].add(amt, mode="promise_in_bounds").reshape(layout.shape)
     d0, d1 = layout.spacing
     gc, _ = _metric(layout)
     vol = gc * d0 * d1 * (2.0 * math.pi if layout.geometry == "axisym" else 1.0)
@@ -371,11 +492,12 @@ def deposit_values(points, values, h, layout, widths, kernel, stencil=None):
 
 
 def gather_weighted(values_flat, flat, w, sign, offset=None):
-    """Stencil sums (M,): sum_s w_ms sign_ms (values_flat[flat_ms] + offset_ms) (mesh -> points)."""
-    v = values_flat[flat] * sign
+    """Stencil sums (M,): sum_s w_sm sign_sm (values_flat[flat_sm] + offset_sm) (mesh -> points;
+    the stencil-major (S, M) arrays of ``stencil_weights``)."""
+    v = values_flat.at[flat].get(mode="promise_in_bounds") * sign
     if offset is not None:
         v = v + offset
-    return jnp.sum(v * w, axis=1)
+    return _sum_rows(v * w)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -392,10 +514,9 @@ def _pipeline(positions, charges, h, targets, target_h, *, layout, kernel, width
     st = sp if same else stencil_weights(targets, layout, twidths, target_h, kernel, bilinear)
     flat, w, wr, _, e0s, e1s, ps, po = st
     e0, e1 = _gradient(phi, layout)
-    table = jnp.stack([phi.reshape(-1), e0.reshape(-1), e1.reshape(-1)], axis=1)
-    v = table[flat]  # one gather of (phi, E0, E1) rows, (M, w0 w1, 3)
-    pot = jnp.sum(w * (ps * v[..., 0] + po), axis=1)
-    e = jnp.stack([jnp.sum(wr * e0s * v[..., 1], axis=1), jnp.sum(w * e1s * v[..., 2], axis=1)], axis=1)
+    pot = gather_weighted(phi.reshape(-1), flat, w, ps, po)
+    e = jnp.stack([gather_weighted(e0.reshape(-1), flat, wr, e0s), gather_weighted(e1.reshape(-1), flat, w, e1s)],
+                  axis=1)
     return pot, e
 
 
