@@ -11,5 +11,5 @@ OBSERVABLE_UNITS = {
     "ledger_work": "J", "ledger_joule": "J", "ledger_loss": "J", "ledger_pressure_work": "J",
     "ledger_count_energy": "J", "ledger_smoothing_energy": "J", "ledger_outflow_energy": "J",
     "outflow_charge": "C", "chemistry_counts": "", "spawned": "", "ledger_residual": "J", "ledger_scale": "J",
-    "electrode_charge": "C", "electrode_current": "A",
+    "electrode_charge": "C", "electrode_current": "A", "induced_charge": "C", "induced_current": "A",
 }

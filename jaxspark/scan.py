@@ -162,6 +162,11 @@ def observe(scene: Scene, state: State, info: StepInfo, carry: dict, params=None
     if "electrode_charge" in carry:  # per electrode (Scene.electrodes order)
         obs["electrode_charge"] = carry["electrode_charge"]
         obs["electrode_current"] = rate(carry["block_electrode_charge"])
+        from .walls import induced_charge, induced_current, planar_gap
+
+        if planar_gap(scene.boundary) is not None:  # Shockley-Ramo, at the observation time
+            obs["induced_charge"] = induced_charge(scene, state)
+            obs["induced_current"] = induced_current(scene, state)
     for ob in scene.observers:
         obs[ob.name] = (ob(scene, state, params) if getattr(ob, "uses_params", False)
                         else ob(scene, state))

@@ -198,3 +198,43 @@ def test_scene_boundary_validation():
               solver=Solver(field_method="auto", mesh=(8, 8)))
     with pytest.raises(ValueError, match="too coarse|integers"):
         _scene(mesh=(2, 2))
+
+
+def test_induced_current_of_charges_drifting_between_the_planes():
+    """Shockley-Ramo in the planar gap: electrons drifting up at v = mu_e V / L induce
+    I_zmax = sum q v / L = -I_zmin (analytic, the electrons alive at each row), the induced charge
+    Q_zmax = -sum q z / L, and between rows -dQ/dt equals the current (its time integral)."""
+    sc = _scene(ions=False, n=4, dt=4.5e-8)  # no electron reaches z = L exactly at a step
+    st0 = sc.initial_state()
+    res = simulate(sc, t_end=23 * 4.5e-8)
+    obs = res.observables
+    t = np.asarray(obs["time"])
+    v = MU_E * 1000.0 / L
+    z0 = np.asarray(st0.positions[:, 1])
+    q = -E_CHARGE * np.asarray(st0.counts)
+    z = z0[None, :] + v * t[:, None]
+    alive = z <= L
+    assert alive[-1].sum() < alive[0].sum() and alive[-1].sum() > 0  # some absorbed on the way
+    I = np.asarray(obs["induced_current"])
+    I_ref = np.sum(np.where(alive, q * v / L, 0.0), axis=1)
+    np.testing.assert_allclose(I[:, 1], I_ref, rtol=1e-8)
+    np.testing.assert_allclose(I[:, 0], -I_ref, rtol=1e-8)
+    Q = np.asarray(obs["induced_charge"])
+    np.testing.assert_allclose(Q[:, 1], -np.sum(np.where(alive, q * z / L, 0.0), axis=1), rtol=1e-8)
+    np.testing.assert_allclose(Q[:, 0], -np.sum(np.where(alive, q * (L - z) / L, 0.0), axis=1), rtol=1e-8)
+    same = np.all(alive[1:] == alive[:-1], axis=1)  # rows with no absorption in between
+    assert same.sum() >= 5
+    dQ = np.diff(Q, axis=0)[same]
+    np.testing.assert_allclose(-dQ, (I[1:] * np.diff(t)[:, None])[same], rtol=1e-8)
+
+
+def test_induced_current_needs_a_planar_gap():
+    from jaxspark.walls import induced_current, planar_gap
+
+    b = _boundary(r_side=0.0)  # the outer wall is an electrode too: not a planar gap
+    sc = _scene(b, ions=False, n=4)
+    assert planar_gap(b) is None and planar_gap(_boundary()) == 1
+    with pytest.raises(ValueError, match="planar gap"):
+        induced_current(sc, sc.initial_state())
+    res = simulate(sc, t_end=1e-7)
+    assert "induced_current" not in res.observables and "electrode_current" in res.observables
