@@ -6,9 +6,15 @@ column, cubic kernel with h = h_over_spacing x the larger mesh spacing. Measures
 - deposit (stencil + scatter), solve (DST + tridiagonal), interpolate (stencil + gradient +
   gather), and the whole electric_field pipeline (one stencil shared by deposit and gather);
 - the gradient of a scalar of the field w.r.t. positions and charges, and its ratio to forward.
-float32 and float64. Timings on a shared 2-core machine are noisy: the load average is recorded.
-Standalone (scripts/_bench.py was not on main when this was written).
-Run: python scripts/bench_mesh.py [--n 100000] [--mesh 512 512] [--repeats 5]
+float32 and float64; wall (median) and process CPU time (median; steadier on a loaded machine).
+--before FILE: also time an earlier jaxspark/field/mesh.py (loaded as a module), interleaved with
+the current one in the same process (rows "before"), with the largest difference of the fields.
+--crossover: the mesh against the free-space direct and tree sums (``crossover`` section and
+docs/figures/mesh_crossover.png): no open-boundary mesh exists, so the mesh runs in a grounded,
+Neumann-walled box 8x the cloud's size around a neutral cloud, and every method's error is
+taken against the direct ring sum (free space; it includes the walls' images for the mesh).
+Timings on a shared 2-core machine are noisy: the load average is recorded.
+Run: python scripts/bench_mesh.py [--n 100000] [--mesh 512 512] [--repeats 5] [--dtypes float32 float64]
 """
 
 from __future__ import annotations
@@ -36,16 +42,38 @@ def _machine():
 
 def _time(fn, repeats):
     t = _bench.timed(fn, repeat=repeats)
+    import jax
+
+    cpu = []
+    for _ in range(repeats):
+        c0 = time.process_time()
+        jax.block_until_ready(fn())
+        cpu.append(time.process_time() - c0)
     return {"median_s": t.median_s, "min_s": t.min_s, "first_call_s": t.first_call_s,
-            "compile_s": t.compile_s, "repeats": t.repeats, "runs_s": list(t.times_s)}
+            "compile_s": t.compile_s, "repeats": t.repeats, "runs_s": list(t.times_s),
+            "cpu_median_s": float(np.median(cpu))}
 
 
-def run(n, mesh, repeats, dtype_name, h_over):
+def _load(path):
+    """An earlier jaxspark/field/mesh.py as a module (its relative imports resolve in jaxspark.field)."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("jaxspark.field._mesh_before", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run(n, mesh, repeats, dtype_name, h_over, fm=None):
     import jax
     import jax.numpy as jnp
 
     from jaxspark.field import Boundary
-    from jaxspark.field import mesh as fm
+
+    if fm is None:
+        from jaxspark.field import mesh as fm
 
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     gap, radius = 1e-2, 1e-2
@@ -66,11 +94,11 @@ def run(n, mesh, repeats, dtype_name, h_over):
     solve = jax.jit(lambda r: fm.solve_modes(r / 8.854e-12, 0.0, layout))
     phi = solve(rho)
 
-    def interp(p, ph):  # the pipeline's interpolation: stencil, -grad phi, one gather of (phi, E0, E1)
+    def interp(p, ph):  # the pipeline's interpolation: stencil, -grad phi, gathers of E0, E1
         flat, w, wr, _, e0s, e1s, _, _ = fm.stencil_weights(p, layout, widths, hh, kname, False)
         e0, e1 = fm._gradient(ph, layout)
-        v = jnp.stack([e0.reshape(-1), e1.reshape(-1)], axis=1)[flat]
-        return jnp.stack([jnp.sum(wr * e0s * v[..., 0], 1), jnp.sum(w * e1s * v[..., 1], 1)], 1)
+        return jnp.stack([fm.gather_weighted(e0.reshape(-1), flat, wr, e0s),
+                          fm.gather_weighted(e1.reshape(-1), flat, w, e1s)], 1)
 
     itp = jax.jit(interp)
     full = jax.jit(lambda p, c: fm._pipeline(p, c, hh, p, hh, layout=layout, kernel=kname, widths=widths,
@@ -95,9 +123,84 @@ def run(n, mesh, repeats, dtype_name, h_over):
         "compile_s": t_compile,
     }
     out["grad_over_forward"] = out["grad"]["median_s"] / out["field"]["median_s"]
+    out["grad_over_forward_cpu"] = out["grad"]["cpu_median_s"] / out["field"]["cpu_median_s"]
     # the public entry point, for the record (validation + dispatch overhead included)
     out["public_electric_field"] = _time(lambda: fm.electric_field(pos_j, q_j, **kw), repeats)
+    out["_field_values"] = np.asarray(full(pos_j, q_j))
     return out
+
+
+def crossover(ns, meshes, dtype_name="float64"):
+    """Error against the free-space direct ring sum and time of direct, tree and mesh (see the
+    module docstring), per N."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxspark.field as jf
+    from jaxspark.field import Boundary
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    rows = []
+    size = 2e-3
+    for n in ns:
+        rng = np.random.default_rng(1)
+        pos = np.stack([np.abs(rng.normal(0, 0.5 * size, n)), rng.normal(0.0, 0.5 * size, n)], 1)
+        pos[:, 0] = np.minimum(pos[:, 0], 2 * size)
+        pos[:, 1] = np.clip(pos[:, 1], -2 * size, 2 * size)
+        q = rng.normal(0, 1e-15, n)
+        q -= q.mean()
+        h = 0.1 * size
+        P, Q = jnp.asarray(pos, dtype), jnp.asarray(q, dtype)
+        row = {"n_particles": n, "h_m": h, "cloud_sd_m": 0.5 * size}
+        ref = None
+        for method in ("direct", "tree"):
+            fn = jax.jit(lambda p, c, m=method: jf.electric_field(p, c, geometry="axisym", kernel="cubic", h=h, method=m))
+            t = _time(lambda: fn(P, Q), 3)
+            E = np.asarray(fn(P, Q))
+            if ref is None:
+                ref = E
+            row[method] = {"time": t, "rel_error_rms": float(np.sqrt(np.mean(np.sum((E - ref) ** 2, 1))
+                                                                  / np.mean(np.sum(ref**2, 1))))}
+        side = 8 * 2 * size
+        b = Boundary("axisym", ((0.0, side), (-side, side)), {"r_max": "neumann", "z_min": 0.0, "z_max": 0.0})
+        row["mesh"] = []
+        for m0 in meshes:
+            mesh = (m0, 2 * m0)
+            hm = max(h, max(b.spacing(mesh)))
+            fn = jax.jit(lambda p, c, mesh=mesh, hm=hm: jf.electric_field(p, c, geometry="axisym", kernel="cubic", h=hm,
+                                                                           method="mesh", boundary=b, mesh=mesh, h_max=hm))
+            t = _time(lambda: fn(P, Q), 3)
+            E = np.asarray(fn(P, Q))
+            row["mesh"].append({"mesh": list(mesh), "h_used_m": hm, "time": t,
+                                "rel_error_rms": float(np.sqrt(np.mean(np.sum((E - ref) ** 2, 1)) / np.mean(np.sum(ref**2, 1))))})
+        rows.append(row)
+        print(f"crossover N={n}: direct {row['direct']['time']['median_s']:.3f} s, tree {row['tree']['time']['median_s']:.3f} s "
+              f"(err {row['tree']['rel_error_rms']:.1e}), mesh " + ", ".join(
+                  f"{r['mesh'][0]}: {r['time']['median_s']:.3f} s err {r['rel_error_rms']:.1e}" for r in row["mesh"]), flush=True)
+    return rows
+
+
+def _figure(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.6))
+    ns = [r["n_particles"] for r in rows]
+    ax[0].loglog(ns, [r["direct"]["time"]["median_s"] for r in rows], "o-", label="direct")
+    ax[0].loglog(ns, [r["tree"]["time"]["median_s"] for r in rows], "s-", label="tree")
+    for k in range(len(rows[0]["mesh"])):
+        lab = "mesh %dx%d" % tuple(rows[0]["mesh"][k]["mesh"])
+        ax[0].loglog(ns, [r["mesh"][k]["time"]["median_s"] for r in rows], "^-", label=lab)
+        ax[1].loglog(ns, [r["mesh"][k]["rel_error_rms"] for r in rows], "^-", label=lab)
+    ax[1].loglog(ns, [max(r["tree"]["rel_error_rms"], 1e-17) for r in rows], "s-", label="tree")
+    ax[0].set(xlabel="N rings", ylabel="field time (s, median, shared 2 cores)")
+    ax[1].set(xlabel="N rings", ylabel="rms relative error vs direct")
+    for a in ax:
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
 
 
 def main():
@@ -108,19 +211,38 @@ def main():
     ap.add_argument("--h-over-spacing", type=float, default=1.0)
     ap.add_argument("--dtypes", nargs="+", default=["float32"])
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--before", type=Path, default=None)
+    ap.add_argument("--crossover", type=int, nargs="*", default=None, help="N values (default none)")
+    ap.add_argument("--crossover-meshes", type=int, nargs="+", default=[64, 128])
     args = ap.parse_args()
     import jax
 
     x64 = "float64" in args.dtypes  # float32-only runs keep JAX's default 32-bit mode (faster index math)
     jax.config.update("jax_enable_x64", x64)
     machine = _machine()
-    rows = [run(args.n, args.mesh, args.repeats, d, args.h_over_spacing) for d in args.dtypes]
+    rows, before = [], []
+    old = _load(args.before) if args.before else None
+    for d in args.dtypes:  # interleaved: before, current, per dtype
+        if old is not None:
+            before.append(run(args.n, args.mesh, args.repeats, d, args.h_over_spacing, fm=old))
+        rows.append(run(args.n, args.mesh, args.repeats, d, args.h_over_spacing))
+        if old is not None:
+            a, b = before[-1].pop("_field_values"), rows[-1]["_field_values"]
+            rows[-1]["max_field_difference_vs_before"] = float(np.max(np.abs(a - b)) / np.max(np.abs(a)))
+        rows[-1].pop("_field_values")
     res = {"machine": machine, "goal": {"field_s": 0.1, "grad_over_forward": 3.0}, "rows": rows}
+    if before:
+        res["before"] = {"source": str(args.before), "rows": before}
+    if args.crossover:
+        res["crossover"] = {"note": "mesh in a grounded / Neumann box 8x the cloud (no open-boundary mesh); "
+                                    "errors against the free-space direct ring sum; float64",
+                            "rows": crossover(args.crossover, args.crossover_meshes)}
+        _figure(res["crossover"]["rows"], ROOT / "docs" / "figures" / "mesh_crossover.png")
     res["machine"]["load_average_end"] = os.getloadavg()
     res["machine"]["jax_enable_x64"] = x64
     _bench.write_json(str(args.out), res)
-    for r in rows:
-        print(f"{r['dtype']}: field {r['field']['median_s']:.3f} s (deposit {r['deposit']['median_s']:.3f}, solve "
+    for r in before + rows:
+        print(("before " if r in before else "") + f"{r['dtype']}: field {r['field']['median_s']:.3f} s (deposit {r['deposit']['median_s']:.3f}, solve "
               f"{r['solve']['median_s']:.3f}, interpolate {r['interpolate']['median_s']:.3f}); grad "
               f"{r['grad']['median_s']:.3f} s = {r['grad_over_forward']:.2f}x")
 
