@@ -149,7 +149,7 @@ def crossover(ns, meshes, dtype_name="float64"):
         pos[:, 1] = np.clip(pos[:, 1], -2 * size, 2 * size)
         q = rng.normal(0, 1e-15, n)
         q -= q.mean()
-        h = 0.1 * size
+        h = 0.25 * size  # the same h for every method; the coarsest crossover mesh has spacing = h
         P, Q = jnp.asarray(pos, dtype), jnp.asarray(q, dtype)
         row = {"n_particles": n, "h_m": h, "cloud_sd_m": 0.5 * size}
         ref = None
@@ -161,7 +161,7 @@ def crossover(ns, meshes, dtype_name="float64"):
                 ref = E
             row[method] = {"time": t, "rel_error_rms": float(np.sqrt(np.mean(np.sum((E - ref) ** 2, 1))
                                                                   / np.mean(np.sum(ref**2, 1))))}
-        side = 8 * 2 * size
+        side = 16 * size  # walls 16 cloud sizes away; spacing side / m0 (r), 2 side / (2 m0) (z)
         b = Boundary("axisym", ((0.0, side), (-side, side)), {"r_max": "neumann", "z_min": 0.0, "z_max": 0.0})
         row["mesh"] = []
         for m0 in meshes:
@@ -213,7 +213,7 @@ def main():
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--before", type=Path, default=None)
     ap.add_argument("--crossover", type=int, nargs="*", default=None, help="N values (default none)")
-    ap.add_argument("--crossover-meshes", type=int, nargs="+", default=[64, 128])
+    ap.add_argument("--crossover-meshes", type=int, nargs="+", default=[64, 128])  # spacing h, h / 2
     args = ap.parse_args()
     import jax
 
