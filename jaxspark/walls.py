@@ -10,6 +10,10 @@ Per side of the Boundary, for a particle found beyond it after a move:
   the outflow of the charge ledger and to that electrode (StepInfo.electrode_charge, C per
   electrode in ``Scene.electrodes`` order); the current into an electrode is the absorbed
   charge per second (observable ``electrode_current``, A; positive for positive charge in);
+  for a planar gap of width d the induced (Shockley-Ramo) current I_e = sum_k q_k v_k . grad phi_e
+  = -dQ_e/dt, i.e. +-sum_k q_k v_z,k / d, and the induced charge Q_e = -sum_k q_k phi_e(x_k) are
+  the observables ``induced_current`` [A] and ``induced_charge`` [C] (phi_e: electrode e at 1 V,
+  the others at 0);
 - ``"open"``: the particle leaves, booked as outflow only.
 
 No particles are injected: where drift carries electrons away from an electrode (the cathode
