@@ -261,7 +261,9 @@ def test_jit_vmap_grad_against_finite_differences():
         if geometry == "3d":
             Ev = jax.vmap(lambda c: f(x, c))(qs)
             for k in range(3):
-                np.testing.assert_allclose(np.asarray(Ev[k]), np.asarray(f(x, qs[k])), rtol=1e-13)
+                one = np.asarray(f(x, qs[k]))  # equal to round-off of the sum's scale
+                np.testing.assert_allclose(np.asarray(Ev[k]), one, rtol=1e-13,
+                                           atol=1e-13 * np.abs(one).max())
         w = rng.normal(size=(n, d))
         gx, gq = jax.jit(jax.grad(lambda p, c: jnp.sum(w * f(p, c)) * 1e-3, argnums=(0, 1)))(x, qs[0])
         loss = lambda p, c: float(np.sum(w * np.asarray(f(p, c)))) * 1e-3  # reuses f's executable

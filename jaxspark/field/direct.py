@@ -112,7 +112,8 @@ def electric_field(
         return direct_sum(model, positions, positions, q, length,
                           kind="field", source_h=hv, target_h=hv, exclude_self=False)
 
-    if model.form == "kernel":  # capped all-pairs sum + near correction (jaxspark.field.near)
+    if model.form == "kernel" and neighbors is not None:
+        # capped all-pairs sum + near correction over the given list (jaxspark.field.near)
         from .near import kernel_field
 
         return kernel_field(model, positions, q, h, neighbors=neighbors)[0]
