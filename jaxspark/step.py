@@ -353,7 +353,7 @@ def environment(scene: Scene, state: State, params, nbrs, pairs=None) -> Env:
     if scene.space_charge or scene.uses_mesh:
         # named so a checkpointed rollout can keep it (policy SAVE_FIELD) instead of
         # recomputing the O(n^2) sum when it rematerialises the step in the backward pass
-        E_self, field_overflow = _self_field(scene, state, params, nbrs)
+        E_self, field_overflow = _self_field(scene, state, params)
         E = E + checkpoint_name(E_self, "self_field")
     ext = _external_field(scene, params)
     if ext is not None:
