@@ -295,13 +295,13 @@ def count_density_from(pg: PairGeometry, counts: Float[Array, " N"], groups: Int
 
 
 @jax.custom_jvp
-def _quotient(x, y):
+def quotient(x, y):
     """x / y whose derivative is (dx - (x / y) dy) / y: finite wherever x / y and 1 / y are
     (the default rule forms x / y^2, which overflows for |y| < 1e-154)."""
     return x / y
 
 
-@_quotient.defjvp
+@quotient.defjvp
 def _quotient_jvp(primals, tangents):
     x, y = primals
     dx, dy = tangents
@@ -333,7 +333,7 @@ def count_volume_from(pg: PairGeometry, counts: Float[Array, " N"], groups: Int[
     n_own = (density_from(pg, groups[pg.k] == groups[pg.j]) if number_density is None
              else number_density)
     n_own = jnp.where(pg.alive & (n_own > 0), n_own, 1.0)
-    volume = jnp.where(ok, _quotient(jnp.abs(counts), jnp.where(ok, A, 1.0)), 1.0 / n_own)
+    volume = jnp.where(ok, quotient(jnp.abs(counts), jnp.where(ok, A, 1.0)), 1.0 / n_own)
     volume = jnp.where(pg.alive, volume, 1.0)
     own = jnp.where(ok, jnp.sign(counts) * A, counts * n_own)
     densities = jnp.where(onehot, own[:, None], signed)

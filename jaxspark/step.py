@@ -33,6 +33,7 @@ from . import transport as tr
 from .scene import LIMITERS, Scene
 from .state import State
 from .units import ELEMENTARY_CHARGE, EPS0, K_BOLTZMANN
+from .sph_engine import quotient
 
 if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
     from jaxtyping import Array, ArrayLike, Bool, Float, Int
@@ -439,20 +440,7 @@ def _safe_div(a, b):
     return jnp.where(ok, a / jnp.where(ok, b, 1.0), jnp.inf)
 
 
-@jax.custom_jvp
-def _quotient(x, y):
-    """x / y with the derivative written d(x/y) = (dx - (x/y) dy) / y: finite wherever x / y and
-    1 / y are (JAX's own rule forms x / y^2, which overflows for |y| < 1e-154, e.g. the
-    normalisations of a sparse species with counts ~1e-250, and turns into inf * 0 = NaN)."""
-    return x / y
-
-
-@_quotient.defjvp
-def _quotient_jvp(primals, tangents):
-    x, y = primals
-    dx, dy = tangents
-    q = x / y
-    return q, (dx - q * dy) / y
+_quotient = quotient  # x / y with a scale-safe derivative (jaxspark.sph_engine.quotient)
 
 
 def _ratio(x, y):
