@@ -283,7 +283,8 @@ class Solver:
     "auto" (scipy cKDTree on CPU, jax-md cell lists on accelerators) | "kdtree" | "jax_md";
     transport_integrator: "euler" (one field evaluation per transport stage) or "midpoint"
     (RK2: two); drift_scheme: "explicit" or "semi_implicit" (v / (1 + dt sigma_k / eps0), the
-    linearly implicit dielectric-relaxation correction, stable for any dt);
+    linearly implicit dielectric-relaxation correction, stable for any dt); ring_nodes: Gauss
+    nodes per panel of the axisymmetric ring-averaged SPH kernel (jaxspark.sph_engine.ring_kernel);
     chemistry_method / chemistry_substeps: passed to jaxspark.chemistry.integrate;
     chemistry_coupling: "local" (eq. 5 as written: each particle's count changes by
     (n_new - n_old) V of its own species, the other species' densities SPH-interpolated; charge
@@ -353,6 +354,7 @@ class Solver:
     spare_capacity: float = 1.0
     density: Optional[str] = None
     product_companion: float = 0.0
+    ring_nodes: int = 6
 
     @property
     def density_form(self) -> str:
@@ -404,6 +406,8 @@ class Solver:
         _check_nonneg("Solver.neighbor_skin", self.neighbor_skin)
         if int(self.chemistry_substeps) < 1:
             raise _err("Solver.chemistry_substeps", self.chemistry_substeps, "an integer >= 1")
+        if isinstance(self.ring_nodes, bool) or int(self.ring_nodes) != self.ring_nodes or int(self.ring_nodes) < 1:
+            raise _err("Solver.ring_nodes", self.ring_nodes, "an integer >= 1")
         if int(self.h_iterations) < 0:
             raise _err("Solver.h_iterations", self.h_iterations, "an integer >= 0")
         if self.dt_fixed is not None:

@@ -159,7 +159,8 @@ def pair_geometry(scene: Scene, state: State, nbrs, *, velocity_smoothing: bool 
         deriv = 2 if scene.has_pressure else (1 if scene.has_diffusion else 0)
         ask = dict(gather=True, symmetric=True, derivatives=deriv)
     return _engine().pair_geometry(state.positions, state.h, _pairs(nbrs), state.alive,
-                                   geometry=scene.geometry, kernel=scene.solver.sph_kernel, **ask)
+                                   geometry=scene.geometry, kernel=scene.solver.sph_kernel,
+                                   n_phi=int(scene.solver.ring_nodes), **ask)
 
 
 def _geometry_at(scene: Scene, state: State, env):

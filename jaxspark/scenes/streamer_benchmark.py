@@ -204,7 +204,9 @@ def _fail(msg):
 def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: float = 2e-4,
                        fine_radius: float = 1.2e-3, levels: int = 3, h_factor: float = 1.3,
                        mesh: int = 64, t_end: float = 0.0, dt_max: float = 2e-11,
-                       refinement: str = "none", seed: int = 0) -> Scene:
+                       drift_scheme: str = "explicit", ring_nodes: int = 6,
+                       neighbor_capacity: float = 1.2, refinement: str = "none",
+                       seed: int = 0) -> Scene:
     """Positive streamer in air between two planes (Bagheri et al. 2018 benchmark, case 1|2|3):
     axisym, bounded mesh field; observables max_field, max_field_z, streamer_length."""
     from ..chemistry import get_mechanism
@@ -254,7 +256,8 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
     solver = Solver(field_method="auto", mesh=(m, m), field_kernel="cubic", sph_kernel="cubic",
                     chemistry_method="exponential", chemistry_substeps=1,
                     chemistry_coupling="conservative", limit_chemistry=False,
-                    dt_max=float(dt_max),
+                    dt_max=float(dt_max), drift_scheme=str(drift_scheme),
+                    ring_nodes=int(ring_nodes), neighbor_capacity=float(neighbor_capacity),
                     safety=Safety(cfl=0.25, dielectric=0.5, diffusion=0.2, chemistry=0.3))
     observers = (MaxField("value", "max_field", "V/m"), MaxField("z", "max_field_z", "m"),
                  MaxField("length", "streamer_length", "m"), MaxElectronDensity())
