@@ -238,3 +238,37 @@ def test_log_external_scales_the_electrode_voltage():
     np.testing.assert_allclose(np.asarray(got_E), np.asarray(want_E), rtol=1e-10, atol=1e-6)
     np.testing.assert_allclose(float(got_max), float(want_max), rtol=1e-12)
     assert float(nominal) < float(want_max) - 2e5  # 0.3 MV/m more background at 1.2 x V
+
+
+def test_semi_implicit_drift_lifts_the_dielectric_limit():
+    """The scene's default drift is semi-implicit (mu / (1 + dt sigma / eps0)): no dielectric
+    limit on dt; the explicit scheme keeps it: at most 0.5 eps0 / sigma (the chemistry's
+    conductivity growth only shortens it), sigma = e n_e mu(E) at the densest electron
+    particle with the benchmark's mobility mu = 2.3987 E^-0.26 m^2/(V s) written out here."""
+    import jax.numpy as jnp
+
+    from jaxspark.step import LIMITER_INDEX, dt_limits, make_step
+
+    si = jaxspark.scenes.get("streamer-benchmark", **SMALL)
+    assert si.solver.drift_scheme == "semi_implicit" and si.solver.ring_nodes == 6
+    ex = jaxspark.scenes.get("streamer-benchmark", drift_scheme="explicit", **SMALL)
+    with pytest.raises(ConfigError, match="drift_scheme"):
+        jaxspark.scenes.get("streamer-benchmark", drift_scheme="implicit", **SMALL)
+    st = si.initial_state()
+    sp = np.asarray(st.species)
+    # a dense electron cloud at the seed (1e6 x the background: n_e ~ 1e19 m^-3)
+    r2 = np.sum((np.asarray(st.positions) - np.array([0.0, 1e-2])) ** 2, axis=1)
+    st = st._replace(counts=st.counts * jnp.asarray(np.where((sp == 0) & (r2 < 1e-6), 1e6, 1.0)))
+    d = LIMITER_INDEX["dielectric"]
+    stepper = make_step(ex)
+    p = ex.default_params()
+    env = stepper.environment(st, p, stepper.neighbors(st))  # the drift scheme does not enter
+    got = jax.jit(lambda s, e: {n: dt_limits(sc, s, e, p, jnp.inf)[d]
+                                for n, sc in (("si", si), ("ex", ex))})(st, env)
+    got = {n: float(v) for n, v in got.items()}
+    ne = np.where(sp == 0, np.asarray(env.densities)[:, 0], 0.0)
+    k = int(np.argmax(ne))
+    sigma = E_CHARGE * ne[k] * 2.3987 * float(np.asarray(env.E_abs)[k]) ** -0.26
+    assert sigma / units.EPS0 > 1e9
+    assert math.isinf(got["si"])
+    assert 0.0 < got["ex"] <= 0.5 * units.EPS0 / sigma * (1 + 1e-6)

@@ -22,9 +22,12 @@ the Neumann wall at r = R reflects them (jaxspark.walls); no particles are injec
 background electrons drift away from the cathode (z = 0) and leave a depleted layer there
 instead of the zero-gradient inflow of the benchmark's fluid models.
 
-Time step: the CFL, dielectric and diffusion limits and dt_max (default 20 ps, which keeps
-the ionisation growth nu_i dt below ~2 at the head fields; the chemistry limit is off: the
-nearly empty M- particles would make it meaningless). Observables (every ``observe_every`` = 5
+Time step: the CFL and diffusion limits and dt_max (default 20 ps, which keeps the ionisation
+growth nu_i dt below ~2 at the head fields; the chemistry limit is off: the nearly empty M-
+particles would make it meaningless). The electron drift is semi-implicit (``drift_scheme``,
+Solver.drift_scheme: mu / (1 + tau sigma / eps0), sigma after the chemistry stage in the
+second half step), so the dielectric-relaxation limit, which falls below 4 ps once the seed is
+ionised, does not apply; ``drift_scheme="explicit"`` keeps it. Observables (every ``observe_every`` = 5
 steps, so at least every 0.1 ns): ``max_field`` max |E| on the mesh [V/m], ``max_field_z`` its z [m] (parabolic refinement
 between mesh nodes), ``streamer_length`` L = 1.25 cm - z(max|E|) [m], ``max_electron_density``
 (electrons deposited on the mesh) [m^-3], and from the run driver ``electrode_current`` (A, per
@@ -204,7 +207,7 @@ def _fail(msg):
 def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: float = 2e-4,
                        fine_radius: float = 1.2e-3, levels: int = 3, h_factor: float = 1.3,
                        mesh: int = 64, t_end: float = 0.0, dt_max: float = 2e-11,
-                       drift_scheme: str = "explicit", ring_nodes: int = 6,
+                       drift_scheme: str = "semi_implicit", ring_nodes: int = 6,
                        neighbor_capacity: float = 1.2, refinement: str = "none",
                        seed: int = 0) -> Scene:
     """Positive streamer in air between two planes (Bagheri et al. 2018 benchmark, case 1|2|3):
@@ -234,6 +237,13 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
         _fail(f"levels: got {levels!r}; expected an integer in 1..6")
     if isinstance(mesh, bool) or int(mesh) != mesh or int(mesh) < 16:
         _fail(f"mesh: got {mesh!r}; expected an integer >= 16 (cells along r and intervals along z)")
+    if drift_scheme not in ("explicit", "semi_implicit"):
+        _fail(f"drift_scheme: got {drift_scheme!r}; expected 'semi_implicit' (mu / (1 + dt "
+              "sigma / eps0), no dielectric-relaxation limit) or 'explicit'")
+    if isinstance(ring_nodes, bool) or int(ring_nodes) != ring_nodes or int(ring_nodes) < 1:
+        _fail(f"ring_nodes: got {ring_nodes!r}; expected an integer >= 1")
+    if not float(neighbor_capacity) >= 1.0:
+        _fail(f"neighbor_capacity: got {neighbor_capacity!r}; expected a multiplier >= 1")
     if refinement != "none":
         _fail(f"refinement: got {refinement!r}; only 'none' for now (adaptive particles: "
               "jaxspark.refine, not yet coupled)")
