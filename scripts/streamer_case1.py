@@ -78,6 +78,8 @@ def _frame_costs(path, steps, times, chunk_steps):
 
 
 def read_run(path: str) -> dict:
+    # a run still writing its file can be read too (the rows written so far)
+    os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")
     import h5py
 
     from jaxspark.scene import LIMITERS
@@ -112,6 +114,7 @@ def read_run(path: str) -> dict:
         "file": os.path.basename(path),
         "overrides": toml.get("overrides", {}),
         "precision": toml.get("run", {}).get("precision", "float64"),
+        "case": int(toml.get("overrides", {}).get("case", 1)),
         "resolution": {"spacing_m": init["spacing"], "fine_radius_m": init["fine_radius"],
                        "levels": init["levels"], "h_factor": init["h_factor"],
                        "mesh": solver["mesh"], "dt_max_s": solver["dt_max"],
@@ -132,7 +135,8 @@ def read_run(path: str) -> dict:
 
 def label_of(run: dict) -> str:
     r = run["resolution"]
-    return (f"spacing {r['spacing_m'] * 1e3:g} mm, mesh {r['mesh'][0]}, dt_max "
+    case = run["overrides"].get("case", 1)
+    return (f"case {case}: " if case != 1 else "") + (f"spacing {r['spacing_m'] * 1e3:g} mm, mesh {r['mesh'][0]}, dt_max "
             f"{r['dt_max_s'] * 1e12:g} ps, {r['drift_scheme']}")
 
 
@@ -164,7 +168,8 @@ def figure(runs: dict, path: str) -> None:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
-    ap.add_argument("runs", nargs="+", help="H5MD files of streamer-benchmark case-1 runs")
+    ap.add_argument("runs", nargs="+", help="H5MD files of streamer-benchmark runs (case 1; a "
+                    "case-3 run is tabulated the same way)")
     ap.add_argument("--out", default=None, help="JSON (default docs/benchmarks/streamer_case1.json)")
     ap.add_argument("--figure", default=None, help="PNG (default docs/figures/streamer_case1.png)")
     args = ap.parse_args(argv)
