@@ -8,7 +8,8 @@ tabulates the benchmark's diagnostics, for a convergence study over resolutions 
 
 Per run: the 0.1-ns series (linear interpolation of the observer rows onto t = 0.1, 0.2, ...
 ns) of max|E| [V/m], z(max|E|) [m], L = 1.25 cm - z(max|E|) [m], the front velocity dL/dt
-[m/s] (central differences over the 0.1-ns series, one-sided at the ends) and max n_e [m^-3];
+[m/s] (central differences over the 0.1-ns series, one-sided at the ends; in the 1-ns table also
+over a 1-ns window, velocity_1ns) and max n_e [m^-3];
 the table at every 1 ns; the resolution (spacing, fine_radius, levels, mesh, dt_max,
 drift_scheme: the run's scene overrides and resolved Solver), the live particles, steps, mean
 dt, how often each dt limit bound, and the cost: wall time (from ``X.log``, the CLI's closing
@@ -77,6 +78,14 @@ def _frame_costs(path, steps, times, chunk_steps):
     return out
 
 
+def _window_velocity(t, L, i, half):
+    """(L[i + half] - L[i - half]) / (t[i + half] - t[i - half]) [m/s], the window clipped at
+    the series' ends: the front velocity over ~1 ns (half = 5 samples of 0.1 ns), which
+    averages out the jitter of z(max|E|) between mesh nodes."""
+    a, b = max(i - half, 0), min(i + half, len(t) - 1)
+    return (L[b] - L[a]) / (t[b] - t[a]) if b > a else 0.0
+
+
 def read_run(path: str) -> dict:
     # a run still writing its file can be read too (the rows written so far)
     os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")
@@ -109,7 +118,9 @@ def read_run(path: str) -> dict:
         table.append({"t_ns": tn, "max_field_MV_m": round(float(Eg[i]) / 1e6, 4),
                       "max_field_z_mm": round(float(zg[i]) * 1e3, 4),
                       "length_mm": round(float(Lg[i]) * 1e3, 4),
-                      "velocity_m_s": round(float(vg[i]), 1), "max_ne_m3": float(f"{neg[i]:.4g}")})
+                      "velocity_m_s": round(float(vg[i]), 1),
+                      "velocity_1ns_m_s": round(float(_window_velocity(grid, Lg, i, 5)), 1),
+                      "max_ne_m3": float(f"{neg[i]:.4g}")})
     return {
         "file": os.path.basename(path),
         "overrides": toml.get("overrides", {}),
@@ -191,10 +202,11 @@ def main(argv=None) -> dict:
     for name, run in runs.items():
         print(f"{name}: {label_of(run)}; reached {run['reached_ns']} ns in {run['steps']} steps, "
               f"wall {run['wall_s']} s, limits {run['dt_limiter_steps']}")
-        print("    t ns  max|E| MV/m  z mm     L mm    dL/dt m/s  max n_e m^-3")
+        print("    t ns  max|E| MV/m  z mm     L mm    dL/dt m/s (0.1 ns, 1 ns)  max n_e m^-3")
         for r in run["per_ns"]:
             print(f"    {r['t_ns']:4d}  {r['max_field_MV_m']:9.4f}  {r['max_field_z_mm']:7.4f}  "
-                  f"{r['length_mm']:7.4f}  {r['velocity_m_s']:10.1f}  {r['max_ne_m3']:.4g}")
+                  f"{r['length_mm']:7.4f}  {r['velocity_m_s']:10.1f} {r['velocity_1ns_m_s']:10.1f}"
+                  f"  {r['max_ne_m3']:.4g}")
     print("->", out, fig)
     return runs
 
