@@ -21,7 +21,7 @@ machine the runs used (for the stored file: the 2-core machine shared with other
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import os
 import re
 import sys
@@ -61,16 +61,19 @@ def _wall_from_log(path):
     return float(m[-1]) if m else None
 
 
-def _frame_costs(path, steps, times, chunk_steps):
+def _frame_costs(path, steps, times, chunk_steps, finished):
     """[(t_ns at the frame, seconds per step since the previous frame)] from the watcher's
-    mtimes (frame k after k x chunk_steps steps); [] without the file."""
+    mtimes (frame k after k x chunk_steps steps; a finished run's last mtime is its last
+    frame, so a watcher started late is aligned at the end); [] without the file."""
     if not os.path.exists(path):
         return []
-    mt = np.loadtxt(path, ndmin=1)
-    mt = np.unique(mt)
+    mt = np.unique(np.loadtxt(path, ndmin=1))
+    first = 0
+    if finished:
+        first = max(int(math.ceil(steps[-1] / chunk_steps)) - (len(mt) - 1), 0)
     out = []
     for k in range(1, len(mt)):
-        s = k * chunk_steps
+        s = min((first + k) * chunk_steps, int(steps[-1]))
         if s > steps[-1]:
             break
         t = float(np.interp(s, steps, times))
@@ -112,6 +115,7 @@ def read_run(path: str) -> dict:
     neg = np.interp(grid, t, ne)
     limits = {LIMITERS[i]: int(c) for i, c in enumerate(lc.sum(0)) if c}
     stem = os.path.splitext(path)[0]
+    wall = _wall_from_log(stem + ".log")
     table = []
     for tn in range(1, int(np.floor(t[-1] * 1e9 + 1e-6)) + 1):
         i = int(np.argmin(np.abs(grid - tn * 1e-9)))
@@ -134,8 +138,9 @@ def read_run(path: str) -> dict:
         "reached_ns": round(float(t[-1]) * 1e9, 4), "t_end_ns": round(res["t_end"] * 1e9, 4),
         "steps": int(s[-1]), "mean_dt_s": float(t[-1] / s[-1]), "min_dt_s": float(dt.min()),
         "dt_limiter_steps": limits, "binding_dt_limit": max(limits, key=limits.get),
-        "wall_s": _wall_from_log(stem + ".log"),
-        "s_per_step_vs_t_ns": _frame_costs(stem + ".frames", s, t, int(res["chunk_steps"])),
+        "wall_s": wall,
+        "s_per_step_vs_t_ns": _frame_costs(stem + ".frames", s, t, int(res["chunk_steps"]),
+                                           wall is not None),
         "per_ns": table,
         "series_0p1ns": {"t_ns": np.round(grid * 1e9, 4).tolist(),
                          "max_field_V_m": Eg.round(1).tolist(), "max_field_z_m": zg.round(8).tolist(),
@@ -186,14 +191,19 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     import _bench as B
 
-    runs = {os.path.splitext(os.path.basename(p))[0]: read_run(p) for p in args.runs}
+    runs = {}
+    for p in args.runs:
+        try:
+            runs[os.path.splitext(os.path.basename(p))[0]] = read_run(p)
+        except (KeyError, OSError, IndexError) as e:  # no observer rows yet (a run just started)
+            print(f"{p}: skipped ({e})")
     out = args.out or B.bench_path("streamer_case1.json")
     B.write_json(out, {
         "description": ("streamer-benchmark case 1 (Bagheri et al. 2018) diagnostics at every "
                         "0.1 ns and per 1 ns for several resolutions and time steps "
                         "(scripts/streamer_case1.py reading `jaxspark run` outputs). velocity: "
                         "dL/dt by central differences of the 0.1-ns L series. Wall times and "
-                        "s_per_step: the 2-core machine shared with other jobs."),
+                        "s_per_step (the first interval includes the compilation): the 2-core machine shared with other jobs."),
         "runs": runs,
     })
     fig = args.figure or os.path.join(os.path.dirname(os.path.dirname(out)), "figures",
