@@ -202,8 +202,10 @@ def main(argv=None) -> dict:
         "description": ("streamer-benchmark case 1 (Bagheri et al. 2018) diagnostics at every "
                         "0.1 ns and per 1 ns for several resolutions and time steps "
                         "(scripts/streamer_case1.py reading `jaxspark run` outputs). velocity: "
-                        "dL/dt by central differences of the 0.1-ns L series. Wall times and "
-                        "s_per_step (the first interval includes the compilation): the 2-core machine shared with other jobs."),
+                        "dL/dt by central differences of the 0.1-ns L series (velocity_1ns: "
+                        "over a 1-ns window). Wall times and s_per_step (the first interval "
+                        "includes the compilation): the 2-core machine shared with other jobs "
+                        "(runs launched at normal priority, at most two at a time)."),
         "runs": runs,
     })
     fig = args.figure or os.path.join(os.path.dirname(os.path.dirname(out)), "figures",
