@@ -175,7 +175,8 @@ def figure(runs: dict, path: str) -> None:
     for a in ax:
         a.set_xlabel("t [ns]")
         a.grid(alpha=0.3)
-    ax[0].legend(fontsize=7)
+    h, lab = ax[0].get_legend_handles_labels()
+    ax[1].legend(h, lab, fontsize=7, loc="lower left")
     fig.suptitle("streamer-benchmark case 1 (jaxspark runs; scripts/streamer_case1.py)")
     fig.tight_layout()
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
