@@ -1,6 +1,8 @@
 """1-D slab geometry (sheets, exact Gauss) and the planar-front scene against the pulled-front
 speed v* = mu E+ + 2 sqrt(D mu E+ alpha_eff(E+)) (Ebert, van Saarloos and Caroli 1997) with the
-relaxation v(t) = v* - 3 / (2 lambda* t), lambda* = sqrt(nu / D) (Ebert and van Saarloos 2000).
+relaxation v(t) = v* - 3 / (2 lambda* t), lambda* = sqrt(nu / D) (Ebert and van Saarloos 2000),
+and the positive front into graded pre-ionisation n0 ~ exp(-x / l) against the speed of the
+edge's level sets, nu l - v_d + D / l.
 
 Reference coefficients: the analytic air model of Bagheri et al. 2018 written out here with
 numpy (mu = 2.3987 E^-0.26, D = 4.3628e-3 E^0.22, alpha = (1.1944e6 + 4.3666e26 / E^3)
@@ -74,6 +76,8 @@ def test_planar_front_bad_input():
         jaxspark.scenes.get("planar-front", field=float("nan"))
     with pytest.raises(ConfigError, match="field"):
         jaxspark.scenes.get("planar-front", field=1e6)  # below breakdown: alpha < eta
+    with pytest.raises(ConfigError, match="background_length"):
+        jaxspark.scenes.get("planar-front", polarity="positive", background_length=-1e-5)
 
 
 def test_planar_front_reference_matches_independent_formula():
@@ -82,6 +86,8 @@ def test_planar_front_reference_matches_independent_formula():
         vs, lam = _pulled(E)
         assert ref["v_star"] == pytest.approx(vs, rel=1e-9)
         assert ref["lambda_star"] == pytest.approx(lam, rel=1e-9)
+        pos = jaxspark.scenes.get("planar-front", field=E, polarity="positive").analytic(None)
+        assert pos["v_graded"] == pytest.approx(_graded(E)[0], rel=1e-9)
 
 
 def _front_speed(E, ppe, t_end):
@@ -115,6 +121,66 @@ def test_negative_front_speed_two_percent(E):
     mu, D, a = _air(E)
     v, vs, _ = _front_speed(E, 2.0, 60.0 / (a * mu * E))
     assert abs(v / vs - 1) < 0.02, (v, vs)
+
+
+def _graded(E):
+    """(v, l) of a positive front into pre-ionisation n0 ~ exp(-x / l), l = 2 / alpha_eff (the
+    scene's default): electrons drift to -x, n_t = D n_xx + v_d n_x + nu n, and n = exp(-(x -
+    v t) / l) solves it for v = nu l - v_d + D / l."""
+    mu, D, a = _air(E)
+    vd = mu * E
+    l = 2.0 / a
+    return a * vd * l - vd + D / l, l
+
+
+def _late_speed(scene):
+    """(straight-line slope of front_position over the second half of the run, result)."""
+    res = jaxspark.simulate(scene)
+    t = np.asarray(res.observables["time"], float)
+    x = np.asarray(res.observables["front_position"], float)
+    m = t > 0.5 * t[-1]
+    return np.polyfit(t[m], x[m], 1)[0], res
+
+
+def test_positive_front_propagates_small():
+    """Positive front (electrons drift to -x) into graded pre-ionisation at 10 MV/m, one sheet
+    per e-fold of it: runs forward (+x) at the speed of the edge's level sets, within 3 %; the
+    field ahead of it is E+ (1-D Gauss, nothing leaves); charge is conserved."""
+    E = 1e7
+    v_ref, l = _graded(E)
+    scene = jaxspark.scenes.get("planar-front", polarity="positive", field=E,
+                                particles_per_efold=1.0)
+    assert scene.analytic(None)["background_length"] == pytest.approx(l, rel=1e-9)
+    v, res = _late_speed(scene)
+    x = np.asarray(res.observables["front_position"], float)
+    assert x[-1] - x[0] > 10 * l
+    assert abs(v / v_ref - 1) < 0.03, (v, v_ref)
+    # Gauss 15 e-folds ahead of the final front (its positive head charge screens the field
+    # over ~8 e-folds ahead of the half-maximum point): applied E+/2 plus every sheet
+    st = res.state
+    xs = np.asarray(st.positions[:, 0])
+    sig = 1.602176634e-19 * np.asarray(st.counts) * np.array([-1, 1, -1])[np.asarray(st.species)]
+    sig = np.where(np.asarray(st.alive), sig, 0.0)
+    xa = x[-1] + 15 * l
+    E_ahead = 0.5 * E + (sig[xs < xa].sum() - sig[xs > xa].sum()) / (2 * EPS0)
+    assert E_ahead == pytest.approx(E, rel=1e-3)
+    q = np.asarray(res.observables["net_charge"], float)
+    np.testing.assert_allclose(q, EPS0 * E, rtol=1e-9)  # the anode's eps0 E+, nothing else
+
+
+@pytest.mark.slow
+def test_positive_front_speed_converges():
+    """Speed against sheets per e-fold of the pre-ionisation (1, 2, 4): the error against
+    nu l - v_d + D / l shrinks at each doubling and is below 0.5 % at 4."""
+    E = 1e7
+    v_ref, _ = _graded(E)
+    errs = []
+    for ppe in (1.0, 2.0, 4.0):
+        scene = jaxspark.scenes.get("planar-front", polarity="positive", field=E,
+                                    particles_per_efold=ppe)
+        errs.append(abs(_late_speed(scene)[0] / v_ref - 1))
+    assert errs[2] < errs[1] < errs[0], errs
+    assert errs[2] < 0.005, errs
 
 
 @pytest.mark.parametrize("coupling", ["kernel_local", "conservative"])
