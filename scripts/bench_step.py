@@ -13,6 +13,16 @@ jobs (numbers vary ~2x run to run). Sizes are bounded so the whole run takes a f
 ``--max-seconds`` stops growing N for a method once one step exceeds it.
 
     /work/venv/bin/python scripts/bench_step.py [--sizes 1000 3000 10000 30000 100000]
+
+``--coupling``: the cost of the chemistry coupling instead (Solver.chemistry_coupling
+"conservative": kernel-weighted scatter onto the other species' particles, against
+"kernel_local": products within the host's support, jaxspark.products, with spawning from free
+slots), on the same scene and state: per N the median of the reaction integration alone
+(chemistry.integrate), of the whole chemistry stage per coupling (stage - integration = the
+coupling's own cost) and of one whole step per coupling. Writes the key ``chemistry_coupling``
+of the --out json and leaves its other keys as they are.
+
+    /work/venv/bin/python scripts/bench_step.py --coupling [--sizes 1000 3000 10000]
 """
 
 from __future__ import annotations
@@ -58,7 +68,7 @@ class UniformRZ:
         return make_state(pos, counts, geometry="axisym", species=species, h=h, key=key)
 
 
-def bench_scene(n: int, method: str) -> Scene:
+def bench_scene(n: int, method: str, coupling: str = "conservative", spare: float = 0.0) -> Scene:
     e = ParticleSpecies("e", -1, units.m_e, Transport(mobility="morrow_lowke", diffusion="morrow_lowke"))
     p = ParticleSpecies("M+", 1, 28.85 * units.AMU, Transport(mobility="morrow_lowke"))
     m = ParticleSpecies("M-", -1, 32.0 * units.AMU, Transport(mobility="morrow_lowke"))
@@ -68,7 +78,7 @@ def bench_scene(n: int, method: str) -> Scene:
         external=ExternalField.point_charge(-1e-7, (0.0, 0.0), softening=1e-3),
         chemistry="air_morrow_lowke",
         solver=Solver(field_method=method, field_kernel="cubic", chemistry_method="exponential",
-                      chemistry_substeps=2, dt_max=1e-11),
+                      chemistry_substeps=2, dt_max=1e-11, chemistry_coupling=coupling),
         t_end=1e-9,
     )
 
@@ -109,6 +119,63 @@ def measure(n: int, method: str, repeats: int) -> dict:
     }
 
 
+def measure_coupling(n: int, method: str, repeats: int) -> dict:
+    """Chemistry coupling cost at N (see the module docstring): seconds per call."""
+    from jaxspark import chemistry
+    from jaxspark import transport as tr
+
+    out = {"n": None, "method": method, "statistic": B.STATISTIC}
+    dt = 1e-12
+    for coupling in ("conservative", "kernel_local"):
+        sc = bench_scene(n, method, coupling)
+        st = sc.initial_state()
+        params = sc.default_params()
+        stepper = stepmod.make_step(sc)
+        nbrs = stepper.neighbors(st)
+        env = stepper.environment(st, params, nbrs)
+        out["n"] = int(st.positions.shape[0])
+        if coupling == "conservative":
+            mech = tr.scene_mechanism(sc)
+            N_gas = jax.numpy.full((out["n"],), sc.gas.number_density)
+
+            def integ(s, en):
+                return chemistry.integrate(mech, en.densities, en.E_abs, N_gas, s.gas_temperature,
+                                           dt, params.get("chemistry"), method=sc.solver.chemistry_method,
+                                           substeps=sc.solver.chemistry_substeps,
+                                           return_amounts=True)[1]
+
+            out["integrate_s"] = B.timed(jax.jit(integ), st, env, repeat=repeats).median_s
+        chem = jax.jit(lambda s, en, sc=sc: stepmod.chemistry_stage(sc, s, en, params, dt)[0].counts)
+        out[f"stage_{coupling}_s"] = B.timed(chem, st, env, repeat=repeats).median_s
+        step_fn = lambda s, nb, stp=stepper: stp.step(s, params, nb)[0].counts  # noqa: E731
+        out[f"step_{coupling}_s"] = B.timed(step_fn, st, nbrs, repeat=repeats).median_s
+        out[f"coupling_{coupling}_s"] = max(out[f"stage_{coupling}_s"] - out["integrate_s"], 0.0)
+        out[f"coupling_{coupling}_share_of_step"] = out[f"coupling_{coupling}_s"] / out[f"step_{coupling}_s"]
+        out["n_pairs"] = int(nbrs.n_pairs) if nbrs is not None else 0
+    return out
+
+
+def main_coupling(args) -> int:
+    data = B.load_json(args.out) if os.path.exists(args.out) else {"benchmark": "step"}
+    rows = []
+    method = args.methods[0]
+    for n in sorted(args.sizes):
+        row = measure_coupling(n, method, args.repeat)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        data["chemistry_coupling"] = {
+            "scene": "bench_step's axisym e/M+/M- scene, air_morrow_lowke (3 species co-located: "
+                     "every product has a carrier in the host's support, nothing spawns)",
+            "machine": B.machine(), "load_average": os.getloadavg()[0],
+            "timing_statistic": B.STATISTIC, "field_method": method, "rows": rows,
+            "note": "integrate_s: reactions alone; stage_<c>_s: the chemistry stage with coupling "
+                    "c; coupling_<c>_s = stage - integrate (the coupling's own cost, per call: "
+                    "one per step); step_<c>_s: one whole step. Wall-clock medians on a shared "
+                    "2-core machine (~2x noise); both couplings timed in the same window."}
+        B.write_json(args.out, data, indent=1)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = B.parser(__doc__, B.bench_path("step.json"))
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000, 30000, 100000])
@@ -118,11 +185,20 @@ def main(argv=None) -> int:
                     help="stop growing N for a method once one step takes longer")
     ap.add_argument("--merge", action="store_true",
                     help="keep the --out json's rows of the methods not run now")
+    ap.add_argument("--coupling", action="store_true",
+                    help="measure the chemistry coupling cost (key chemistry_coupling) only")
     args = ap.parse_args(argv)
+    if args.coupling:
+        if args.sizes == ap.get_default("sizes"):
+            args.sizes = [1000, 3000, 10000]
+        if args.methods == ap.get_default("methods"):
+            args.methods = ["tree"]
+        return main_coupling(args)
     if args.quick:
         args.sizes = [n for n in args.sizes if n <= 1000] or [1000]
     rows = []
     kept, old_notes = [], {}
+    old_all = B.load_json(args.out)
     if args.merge and os.path.exists(args.out):
         old = B.load_json(args.out)
         kept = [r for r in old.get("rows", []) if r["method"] not in args.methods]
@@ -148,6 +224,8 @@ def main(argv=None) -> int:
                "note": "step_s: median wall time of one jitted step (3 environment evaluations, "
                        "1 chemistry solve, 2 transport stages); shares are component time x "
                        "calls per step / step time; shared 2-core machine, ~2x noise"}
+        if "chemistry_coupling" in old_all:  # written by --coupling: kept as it is
+            out["chemistry_coupling"] = old_all["chemistry_coupling"]
         B.write_json(args.out, out, indent=1)
         return fits
 

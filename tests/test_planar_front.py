@@ -142,6 +142,34 @@ def _late_speed(scene):
     return np.polyfit(t[m], x[m], 1)[0], res
 
 
+def test_positive_front_setup_field():
+    """The positive set-up before any step (no compile of the run): E = 0 behind the anode
+    layer and E+ from its edge to the far end (1-D Gauss from the sheets, numpy), the graded
+    pre-ionisation n0 ~ exp(-x / l) ahead of the layer, and electrons right of the anode."""
+    E = 1e7
+    _, l = _graded(E)
+    scene = jaxspark.scenes.get("planar-front", polarity="positive", field=E)
+    st = scene.initial_state()
+    x = np.asarray(st.positions[:, 0])
+    sp = np.asarray(st.species)
+    sig = 1.602176634e-19 * np.asarray(st.counts) * np.array([-1, 1, -1])[sp]
+    E_app = scene.external.vector[0]
+
+    def gauss(xa):
+        return E_app + (sig[x < xa].sum() - sig[x > xa].sum()) / (2 * EPS0)
+
+    assert gauss(x.min() - 1e-9) == pytest.approx(0.0, abs=1e-6 * E)
+    xe = x[sp == 0]
+    for xa in np.linspace(xe.min(), x.max(), 7)[:-1] + 0.5 * scene.initial.spacing:
+        assert gauss(xa) == pytest.approx(E, rel=1e-9)
+    xs = scene.initial.x_seed
+    ahead = (sp == 0) & (x > xs + 2 * l) & (x < xs + 8 * l)
+    c = np.asarray(st.counts)[ahead]
+    slope = np.polyfit(x[ahead], np.log(c), 1)[0]
+    assert slope == pytest.approx(-1.0 / l, rel=1e-9)
+
+
+@pytest.mark.slow
 def test_positive_front_propagates_small():
     """Positive front (electrons drift to -x) into graded pre-ionisation at 10 MV/m, one sheet
     per e-fold of it: runs forward (+x) at the speed of the edge's level sets, within 3 %; the
