@@ -192,7 +192,7 @@ def main(argv=None) -> int:
         if args.sizes == ap.get_default("sizes"):
             args.sizes = [1000, 3000, 10000]
         if args.methods == ap.get_default("methods"):
-            args.methods = ["tree"]
+            args.methods = ["direct"]
         return main_coupling(args)
     if args.quick:
         args.sizes = [n for n in args.sizes if n <= 1000] or [1000]
