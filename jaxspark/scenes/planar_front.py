@@ -4,8 +4,13 @@ mechanism, space charge on, in the 1-D slab geometry (sheets, exact Gauss field)
 
 The applied field points along -x for ``polarity="negative"`` (electrons drift to +x, the
 negative front runs with them) and along +x for ``"positive"`` (electrons drift to -x, the front
-runs against them into a uniform background ionisation): both fronts move to +x. A Gaussian seed
-of neutral plasma starts at ``x_seed``. Ahead of a negative front the field is the applied one,
+runs against them): both fronts move to +x. The negative front starts from a Gaussian seed of
+neutral plasma at ``x_seed``. The positive front starts from an anode layer (ion sheets carrying
+sigma = eps0 E+ at the left end, E+/2 applied, so that the field is 0 behind it and E+ ahead),
+a plasma layer, and graded pre-ionisation n0 ~ exp(-x / l), l = ``background_length`` (default
+2 / alpha_eff): it moves at v = nu l - v_d + D / l, the speed at which exp(-(x - v t) / l)
+solves n_t = D n_xx + v_d n_x + nu n (a uniform background, l = inf, grows everywhere at once
+and has no front); its sheets are kernel-smeared. Ahead of a negative front the field is the applied one,
 E+ = ``field``, and the pulled front moves at v* = v_d(E+) + 2 sqrt(D(E+) nu(E+)) with
 nu = (alpha - eta) v_d (Ebert, van Saarloos and Caroli, PRE 55, 1530 (1997)); from a steep seed
 v(t) = v* - 3 / (2 lambda* t), lambda* = sqrt(nu / D) (Ebert and van Saarloos, Physica D 146, 1
