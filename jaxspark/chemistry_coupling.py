@@ -40,12 +40,11 @@ def conductivity_growth_rate(scene, state, env, params):
                       params.get("chemistry"))
     num = jnp.zeros((n,), dtype)
     den = jnp.zeros((n,), dtype)
+    mobilities = tr.mobility_of_each_species(scene, params, env.E_abs, N_gas)
     for i, sp in enumerate(scene.species):
         if sp.transport.motion != "drift" or sp.charge_number == 0:
             continue
-        idx = jnp.full((n,), i, dtype=jnp.int32)
-        mu = tr.species_mobility(scene, params, idx, env.E_abs, N_gas)
-        w = abs(sp.charge_number) * mu
+        w = abs(sp.charge_number) * mobilities[i]
         num = num + w * src[:, i]
         den = den + w * jnp.abs(env.densities[:, i])
     ok = den > 0

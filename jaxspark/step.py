@@ -371,18 +371,17 @@ def environment(scene: Scene, state: State, params, nbrs, pairs=None) -> Env:
     rate = jnp.zeros((n,), dtype)
     if scene.needs_density and scene.space_charge:
         N_gas = jnp.full((n,), scene.gas.number_density, dtype)
+        mobilities = tr.mobility_of_each_species(scene, params, E_abs, N_gas)
         for i, sp in enumerate(scene.species):
             t = sp.transport
             if t.motion == "immobile" or sp.charge_number == 0:
                 continue
-            idx = jnp.full((n,), i, dtype=jnp.int32)
             ni = jnp.abs(densities[:, i])
             qe = abs(sp.charge_number) * ELEMENTARY_CHARGE
             if t.motion == "drift":
-                mu = tr.species_mobility(scene, params, idx, E_abs, N_gas)
-                rate = rate + qe * ni * mu / EPS0
+                rate = rate + qe * ni * mobilities[i] / EPS0
             else:
-                nu = tr.species_collision_frequency(scene, params, idx, E_abs, N_gas)
+                nu = tr.species_collision_frequency(scene, params, i, E_abs, N_gas)
                 wp2 = ni * qe * qe / (EPS0 * sp.mass)
                 rate = rate + wp2 / jnp.maximum(nu, jnp.sqrt(wp2))
     return Env(E, E_abs, own_N, volume, densities, rate, nbrs, field_overflow,

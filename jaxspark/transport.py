@@ -11,7 +11,8 @@ Small pure functions, SI units, jit/vmap/grad-safe (double-where at the removabl
 - :func:`energy_update`: eq. 3 for one particle with fixed heating power and gas temperature,
   exactly: (3/2) k |c| dT/dt = (1 - g) H - |c| nu' k (T - T_gas).
 - :func:`vibrational_update`: d(vib)/dt = g H - vib / tau_VT, exactly.
-- :func:`species_mobility`, :func:`species_diffusion`, :func:`species_collision_frequency`:
+- :func:`species_mobility`, :func:`mobility_of_each_species`, :func:`species_diffusion`,
+  :func:`species_collision_frequency`:
   per-particle transport coefficients from the scene's species data and the params pytree.
 - :func:`scene_mechanism`: the scene's chemistry mechanism restricted to its species.
 """
@@ -23,6 +24,7 @@ import math
 from typing import TYPE_CHECKING, Sequence, Tuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from .units import ELEMENTARY_CHARGE
 
@@ -38,6 +40,7 @@ __all__ = [
     "energy_update",
     "vibrational_update",
     "species_mobility",
+    "mobility_of_each_species",
     "species_diffusion",
     "species_collision_frequency",
     "species_table",
@@ -164,47 +167,58 @@ def species_table(scene, values: Sequence[float], dtype=None) -> Float[Array, " 
 
 
 def _per_particle(scene, species, per_species_fn, E_abs, N_gas):
-    """Evaluate per_species_fn(i, sp, E_abs, N_gas) -> (N,) for every species and select."""
+    """per_species_fn(i, sp, E_abs, N_gas) -> (N,) selected by every particle's species; with a
+    species index ``species`` (int): that species' value at every particle (no selection)."""
+    if isinstance(species, (int, np.integer)):
+        i = int(species)
+        return per_species_fn(i, scene.species[i], E_abs, N_gas)
     out = jnp.zeros_like(E_abs)
     for i, sp in enumerate(scene.species):
         out = jnp.where(species == i, per_species_fn(i, sp, E_abs, N_gas), out)
     return out
 
 
-def _model_mobility(sp, model, E_abs, N_gas):
-    if model == "morrow_lowke":
-        from .chemistry.air import morrow_lowke
+class _Models:
+    """The coefficient models at one (E_abs, N_gas), each evaluated once (shared by species)."""
 
-        c = morrow_lowke(E_abs, N_gas)
+    def __init__(self, E_abs, N_gas):
+        self.E_abs, self.N_gas, self._done = E_abs, N_gas, {}
+
+    def __call__(self, model: str):
+        if model not in self._done:
+            if model == "morrow_lowke":
+                from .chemistry.air import morrow_lowke
+
+                self._done[model] = morrow_lowke(self.E_abs, self.N_gas)
+            else:
+                from .chemistry.air import analytic_air
+
+                self._done[model] = analytic_air(self.E_abs, self.N_gas)
+        return self._done[model]
+
+
+def _model_mobility(sp, model, models: _Models):
+    if model == "morrow_lowke":
+        c = models(model)
         if sp.mass < ELECTRON_MASS_LIMIT:
             return c.mobility_electron
         return c.mobility_positive if sp.charge_number > 0 else c.mobility_negative
     if model == "air_analytic":
-        from .chemistry.air import analytic_air
-
         if sp.mass >= ELECTRON_MASS_LIMIT:
             raise ValueError(f"species {sp.name!r}: mobility model 'air_analytic' is for electrons only")
-        return analytic_air(E_abs, N_gas).mobility
+        return models(model).mobility
     raise ValueError(f"mobility model: unknown {model!r}")
 
 
-def _model_diffusion(sp, model, E_abs, N_gas):
+def _model_diffusion(sp, model, models: _Models):
     if sp.mass >= ELECTRON_MASS_LIMIT:
         raise ValueError(f"species {sp.name!r}: diffusion model {model!r} is for electrons only")
     if model == "morrow_lowke":
-        from .chemistry.air import morrow_lowke
-
-        return morrow_lowke(E_abs, N_gas).diffusion
-    from .chemistry.air import analytic_air
-
-    return analytic_air(E_abs, N_gas).diffusion
+        return models(model).diffusion
+    return models("air_analytic").diffusion
 
 
-def species_mobility(scene, params: dict, species: Int[Array, " n"], E_abs: Float[Array, " n"], N_gas: Float[Array, " n"]) -> Float[Array, " n"]:
-    """|mu| per particle [m^2/(V s)] (0 for immobile species), times exp(params log_mobility).
-
-    Momentum species without a given mobility: mu = |z| e / (m nu).
-    """
+def _mobility_fn(params, models: _Models):
     logm = params["log_mobility"]
 
     def fn(i, sp, E, N):
@@ -212,23 +226,42 @@ def species_mobility(scene, params: dict, species: Int[Array, " n"], E_abs: Floa
         if t.motion == "immobile":
             return jnp.zeros_like(E)
         if isinstance(t.mobility, str):
-            mu = _model_mobility(sp, t.mobility, E, N)
+            mu = _model_mobility(sp, t.mobility, models)
         elif t.mobility is not None:
             mu = jnp.full_like(E, t.mobility)
         else:
             mu = jnp.full_like(E, abs(sp.charge_number) * ELEMENTARY_CHARGE / (sp.mass * t.collision_frequency))
         return mu * jnp.exp(logm[i])
 
-    return _per_particle(scene, species, fn, E_abs, N_gas)
+    return fn
 
 
-def species_collision_frequency(scene, params: dict, species: Int[Array, " n"], E_abs: Float[Array, " n"],
+def species_mobility(scene, params: dict, species: Int[Array, " n"] | int, E_abs: Float[Array, " n"], N_gas: Float[Array, " n"]) -> Float[Array, " n"]:
+    """|mu| per particle [m^2/(V s)] (0 for immobile species), times exp(params log_mobility).
+
+    species: every particle's species (N,), or one species index (int): that species' mobility
+    at every particle. Momentum species without a given mobility: mu = |z| e / (m nu).
+    """
+    return _per_particle(scene, species, _mobility_fn(params, _Models(E_abs, N_gas)), E_abs, N_gas)
+
+
+def mobility_of_each_species(scene, params: dict, E_abs: Float[Array, " n"], N_gas: Float[Array, " n"]
+                             ) -> Tuple[Float[Array, " n"], ...]:
+    """Every species' |mu| at every particle [m^2/(V s)]: entry i is ``species_mobility`` with
+    species i (one evaluation of each coefficient model for all species)."""
+    fn = _mobility_fn(params, _Models(E_abs, N_gas))
+    return tuple(fn(i, sp, E_abs, N_gas) for i, sp in enumerate(scene.species))
+
+
+def species_collision_frequency(scene, params: dict, species: Int[Array, " n"] | int, E_abs: Float[Array, " n"],
                                 N_gas: Float[Array, " n"]) -> Float[Array, " n"]:
     """Momentum-transfer frequency nu per particle [1/s] (momentum species; 0 otherwise).
 
-    nu = collision_frequency exp(-log_mobility) if given, else |z| e / (m mu(E)).
+    nu = collision_frequency exp(-log_mobility) if given, else |z| e / (m mu(E)); species as
+    for :func:`species_mobility`.
     """
     logm = params["log_mobility"]
+    mobility = _mobility_fn(params, _Models(E_abs, N_gas))
 
     def fn(i, sp, E, N):
         t = sp.transport
@@ -236,20 +269,22 @@ def species_collision_frequency(scene, params: dict, species: Int[Array, " n"], 
             return jnp.zeros_like(E)
         if t.collision_frequency is not None:
             return jnp.full_like(E, t.collision_frequency) * jnp.exp(-logm[i])
-        mu = species_mobility(scene, params, jnp.full(E.shape, i, dtype=jnp.int32), E, N)
+        mu = mobility(i, sp, E, N)
         return abs(sp.charge_number) * ELEMENTARY_CHARGE / (sp.mass * mu)
 
     return _per_particle(scene, species, fn, E_abs, N_gas)
 
 
-def species_diffusion(scene, params: dict, species: Int[Array, " n"], E_abs: Float[Array, " n"], N_gas: Float[Array, " n"]) -> Float[Array, " n"]:
-    """D per particle [m^2/s], times exp(params log_diffusion)."""
+def species_diffusion(scene, params: dict, species: Int[Array, " n"] | int, E_abs: Float[Array, " n"], N_gas: Float[Array, " n"]) -> Float[Array, " n"]:
+    """D per particle [m^2/s], times exp(params log_diffusion); species as for
+    :func:`species_mobility`."""
     logd = params["log_diffusion"]
+    models = _Models(E_abs, N_gas)
 
     def fn(i, sp, E, N):
         t = sp.transport
         if isinstance(t.diffusion, str):
-            D = _model_diffusion(sp, t.diffusion, E, N)
+            D = _model_diffusion(sp, t.diffusion, models)
         else:
             D = jnp.full_like(E, t.diffusion)
         return D * jnp.exp(logd[i])

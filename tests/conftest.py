@@ -1,9 +1,39 @@
-"""Test configuration: float64 everywhere (the project's rule for tests)."""
+"""Test configuration: float64 everywhere (the project's rule for tests).
 
+``JAXSPARK_TEST_CPU_LOG=path``: append one JSON line per test with its CPU seconds (this process
+plus the child processes it waited for: notebook kernels, CLI subprocesses) and its wall
+seconds, setup + call + teardown; CPU time does not depend on what else the machine runs, so
+it is what scripts/suite_cpu.py sums per file (docs/benchmarks/suite.json).
+"""
+
+import json
 import os
+import resource
+import time
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+_CPU_LOG = os.environ.get("JAXSPARK_TEST_CPU_LOG")
+
+
+def _cpu_s() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+if _CPU_LOG:
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        c0, t0 = _cpu_s(), time.perf_counter()
+        yield
+        rec = {"test": item.nodeid, "cpu_s": round(_cpu_s() - c0, 3),
+               "wall_s": round(time.perf_counter() - t0, 3), "pid": os.getpid(),
+               "load": round(os.getloadavg()[0], 2)}
+        with open(_CPU_LOG, "a") as f:
+            f.write(json.dumps(rec) + "\n")

@@ -59,15 +59,21 @@ def _scene(free=0, spare=1.0, mech=None, species=("e", "M+")):
                  t_end=2e-10, chunk_steps=5, observe_every=1)
 
 
+#: free slots of the reference run: 30 + 30 = 60 slots, the size the driver grows a State
+#: without free slots to (spare_capacity 1), so the overflow test's recomputed chunk reuses
+#: the reference run's compiled chunk
+FREE = 30
+
+
 @functools.lru_cache(maxsize=None)
 def _run_with_free_slots():
-    scene = _scene(free=10)
+    scene = _scene(free=FREE)
     return scene, jaxspark.simulate(scene, n_steps=5)
 
 
 def test_products_spawn_where_no_carrier_and_ledgers_close():
     """The 8 electrons farther than their support 2 h from the last M+ sheet spawn M+
-    particles at their own positions (from 10 free slots, counted in the ``spawned``
+    particles at their own positions (from 30 free slots, counted in the ``spawned``
     observable), once: the spawned ones carry their later products; the other electrons' M+
     goes onto M+ sheets within their support. Each species' count ledger (counts now - at start =
     chemistry_counts - outflow) and the charge close to 1e-12 relative."""
@@ -121,11 +127,11 @@ def test_zero_spare_capacity_is_an_error_naming_reaction_and_species():
 def test_mechanism_species_missing_from_the_scene():
     """air_analytic's attachment makes M-, which an (e, M+) scene lacks."""
     with pytest.raises(ValueError, match=r"'attachment'.*\['M-'\]"):
-        jaxspark.simulate(_scene(free=10, mech="air_analytic"), n_steps=1)
+        jaxspark.simulate(_scene(free=FREE, mech="air_analytic"), n_steps=1)
 
 
 def test_non_finite_rate_is_an_error_naming_the_reaction():
-    scene = _scene(free=10)
+    scene = _scene(free=FREE)
     params = scene.default_params()
     params["chemistry"] = jax.tree_util.tree_map(lambda v: v + np.inf, params["chemistry"])
     with pytest.raises(ValueError, match=r"'ionization'.*finite number >= 0"):
@@ -160,12 +166,16 @@ def test_axisym_products_within_host_support():
     nbrs = stepper.neighbors(st)
     z = np.array([-1.0, 1.0, -1.0])
 
-    def stage(c):
-        s = st._replace(counts=st.counts.at[:].set(c))
+    @jax.jit  # one compile for the 7 stages
+    def stage_fn(c):
+        s = st._replace(counts=c)
         env = stepper.environment(s, params, nbrs)
         new, _ = chemistry_stage(scene, s, env, params, 1e-13)
-        return (np.where(np.asarray(new.alive), np.asarray(new.counts), 0.0),
-                np.asarray(new.positions), np.asarray(new.species), np.asarray(new.alive))
+        return new.counts, new.positions, new.species, new.alive
+
+    def stage(c):
+        counts, pos, spn, alive = (np.asarray(x) for x in stage_fn(jax.numpy.asarray(c)))
+        return np.where(alive, counts, 0.0), pos, spn, alive
 
     alive0 = np.asarray(st.alive)
     c0 = np.asarray(st.counts).copy()
