@@ -14,7 +14,7 @@ Goal: every step compiles in <= 30 s on the 2-core machine (``target_s``, checke
 process CPU time ``total_cpu_s``, which is the wall time of an idle machine: XLA:CPU compiles a
 module on one thread). Wall times on a shared machine include waiting (load average recorded).
 
-    python scripts/bench_compile.py [--quick] [--cases leader-tip/tree,...] [--merge]
+    python scripts/bench_compile.py [--quick] [--cases leader-tip/tree,...] [--merge] [--no-run] [--no-chunk]
 """
 
 from __future__ import annotations
@@ -49,7 +49,8 @@ def cases(quick: bool) -> list:
     return out
 
 
-def measure_case(name: str, overrides: dict, method, repeat: int) -> dict:
+def measure_case(name: str, overrides: dict, method, repeat: int, run: bool = True,
+                 chunk: bool = True) -> dict:
     """Lower + compile times of one scene's step and chunk (run in a fresh process)."""
     import dataclasses
 
@@ -74,14 +75,19 @@ def measure_case(name: str, overrides: dict, method, repeat: int) -> dict:
     build_s = time.perf_counter() - t0
     step = B.compile_time(jax.jit(stepper.step_fn), state, params, nbrs, t_stop)
     compiled = step.pop("compiled")
-    run = B.timed(compiled, state, params, nbrs, t_stop, repeat=repeat)
+    step_run = None
+    if run:
+        r = B.timed(compiled, state, params, nbrs, t_stop, repeat=repeat)
+        step_run = {"median_s": r.median_s, "repeats": r.repeats, "statistic": B.STATISTIC}
     k = int(sc.chunk_steps)
-    chunk = B.compile_time(jax.jit(lambda st, p, nb: rollout(sc, st, p, k, nbrs=nb)), state, params, nbrs)
-    chunk.pop("compiled")
+    chunk_t = None
+    if chunk:
+        chunk_t = B.compile_time(jax.jit(lambda st, p, nb: rollout(sc, st, p, k, nbrs=nb)), state,
+                                 params, nbrs)
+        chunk_t.pop("compiled")
     return {"scene": name, "overrides": overrides, "field_method": sc.solver.field_method,
             "n": int(state.positions.shape[0]), "geometry": sc.geometry, "chunk_steps": k,
-            "build_s": build_s, "step": step, "chunk": chunk,
-            "step_run": {"median_s": run.median_s, "repeats": run.repeats, "statistic": B.STATISTIC},
+            "build_s": build_s, "step": step, "chunk": chunk_t, "step_run": step_run,
             "load_average": list(os.getloadavg())}
 
 
@@ -89,11 +95,14 @@ def main(argv=None) -> int:
     ap = B.parser(__doc__, B.bench_path("compile.json"))
     ap.add_argument("--cases", default=None, help="comma list of case labels (default: all)")
     ap.add_argument("--merge", action="store_true", help="keep the --out file's other cases")
+    ap.add_argument("--no-run", action="store_true", help="skip the step's run time (step_run null)")
+    ap.add_argument("--no-chunk", action="store_true", help="skip the chunk's compile (chunk null)")
     ap.add_argument("--case-json", default=None, help=argparse_hidden())
     args = ap.parse_args(argv)
     if args.case_json:  # child process: one case, result on stdout
         name, over, method = json.loads(args.case_json)
-        print("RESULT " + json.dumps(measure_case(name, over, method, args.repeat)), flush=True)
+        print("RESULT " + json.dumps(measure_case(name, over, method, args.repeat, not args.no_run,
+                                                  not args.no_chunk)), flush=True)
         return 0
     todo = cases(args.quick)
     if args.cases:
@@ -105,6 +114,7 @@ def main(argv=None) -> int:
     for label, name, over, method in todo:
         cmd = [sys.executable, os.path.abspath(__file__), "--repeat", str(args.repeat),
                "--case-json", json.dumps([name, over, method])]
+        cmd += ["--no-run"] * args.no_run + ["--no-chunk"] * args.no_chunk
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         wall = time.perf_counter() - t0

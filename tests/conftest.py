@@ -20,6 +20,23 @@ jax.config.update("jax_enable_x64", True)
 
 _CPU_LOG = os.environ.get("JAXSPARK_TEST_CPU_LOG")
 
+#: the files that cost most (CPU seconds, docs/benchmarks/suite.json), most expensive first.
+#: They are collected first, and with ``--dist loadfile --no-loadscope-reorder`` the xdist
+#: workers take files in collection order: the long files start at once and the short ones
+#: fill the end (longest-first scheduling), instead of a long file starting last on one worker.
+HEAVY_FIRST = ("test_notebooks.py", "test_leader_tip.py", "test_field_direct.py",
+               "test_products.py", "test_field_mesh.py", "test_tree.py", "test_step_validation.py",
+               "test_stability.py", "test_step.py", "test_plot.py", "test_readme.py",
+               "test_planar_front.py", "test_cli.py", "test_sph_engine.py", "test_axis_ring.py",
+               "test_streamer_benchmark.py", "test_scan.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Heavy files first (HEAVY_FIRST order), every file's tests in their own order."""
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    first = len(rank)
+    items[:] = sorted(items, key=lambda it: rank.get(it.path.name, first))
+
 
 def _cpu_s() -> float:
     own = resource.getrusage(resource.RUSAGE_SELF)
