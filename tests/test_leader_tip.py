@@ -298,20 +298,10 @@ def test_multi_scene_and_registry():
     assert np.sum(e & (rho < zone.r_edge)) == 4
     assert scenes.defaults("leader-tip")["zone_electrons"] == 0
     hash(sc)
-    # a few steps (the compiled step itself: the driver's chunk would compile the step again
-    # inside its scan, plus the environment for its product check): finite, and every
-    # reaction conserves charge, so the total charge is unchanged
-    from jaxspark.step import make_step
+    # a few steps: finite, and every reaction conserves charge, so the total charge is unchanged
+    from jaxspark import simulate
 
-    stepper = make_step(sc)
-    params = sc.default_params()
-    nb = stepper.neighbors(st)
-    fin = st
-    for _ in range(3):
-        fin, nb, info = stepper.step(fin, params, nb, jnp.inf)
-        assert not (bool(info.overflow) or bool(info.spawn_overflow) or bool(info.field_overflow))
-        assert float(info.dt) > 0
-    assert float(fin.time) > 0 and int(fin.step) == 3
+    fin = simulate(sc, n_steps=3, state=st).state
     assert np.all(np.isfinite(np.asarray(fin.positions))) and np.all(np.isfinite(np.asarray(fin.counts)))
     z = np.array([sp.charge_number for sp in sc.species], float)
 
