@@ -54,6 +54,7 @@ with concrete arrays, :func:`split` raises ValueError for them.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
@@ -72,7 +73,7 @@ __all__ = ["Stencil", "STENCILS", "DEFAULT_STENCIL", "stencil_for", "daughters",
            "split", "merge", "merge_partners", "Region", "FieldStrength", "IonisationLength",
            "DensityGradient", "Refinement", "target_h", "refine_pass", "PassInfo",
            "check_start", "grown_state", "SPLIT_DENSITY_ERROR", "Local", "grad_ratio",
-           "needs_gradient", "track_lineage"]
+           "needs_gradient", "track_lineage", "EVEN_STENCILS", "even_stencil"]
 
 
 class Stencil(NamedTuple):
@@ -115,6 +116,25 @@ STENCILS = {
     "cube9": _make("cube9", _CUBE, 0.0555556, 0.325, 0.95, 3),
 }
 
+#: Even stencils: 2^D daughters of weight 2^-D at the centres of the 2^D sub-cells of the
+#: parent's cell (side h / h_eta, the spacing adapt_h gives h for), i.e. at eps h with
+#: eps = sqrt(D) / (4 h_eta), alpha = 1/2 (the h adapt_h gives them). A lattice split this way is
+#: the lattice of half the spacing; the literature stencils above, optimised with the daughters'
+#: h held at alpha h, cluster once h adapts (scripts/refine_stencils.py, "adapted").
+EVEN_STENCILS = {"line2": 1, "square4": 2, "cube8": 3}
+
+
+def even_stencil(name: str, h_eta: float = 1.2) -> Stencil:
+    """The even stencil ``name`` (:data:`EVEN_STENCILS`) for Solver.h_eta = ``h_eta``."""
+    d = EVEN_STENCILS[name]
+    corners = [tuple(np.array(c) / math.sqrt(d)) for c in itertools.product((-1.0, 1.0), repeat=d)]
+    k = len(corners)
+    return Stencil(name, tuple(tuple(float(x) for x in u) for u in corners), (1.0 / k,) * k,
+                   float(math.sqrt(d) / (4.0 * float(h_eta))), 0.5)
+
+
+STENCILS.update({name: even_stencil(name) for name in EVEN_STENCILS})
+
 #: The stencil a geometry uses unless Refinement.stencil names another.
 DEFAULT_STENCIL = {"1d": "line3", "2d": "hex7", "axisym": "hex7", "3d": "cube9"}
 
@@ -126,13 +146,16 @@ DEFAULT_STENCIL = {"1d": "line3", "2d": "hex7", "axisym": "hex7", "3d": "cube9"}
 SPLIT_DENSITY_ERROR = {"lattice": 0.005, "cloud": 0.01, "axisym_lattice": 0.005}
 
 
-def stencil_for(geometry: str, name: Optional[str] = None) -> Stencil:
-    """The stencil ``name`` (default: DEFAULT_STENCIL[geometry]); ValueError if it does not fit
-    the geometry's dimension."""
+def stencil_for(geometry: str, name: Optional[str] = None, h_eta: Optional[float] = None
+                ) -> Stencil:
+    """The stencil ``name`` (default: DEFAULT_STENCIL[geometry]; an even stencil's eps for
+    Solver.h_eta = ``h_eta``, default 1.2); ValueError if it does not fit the geometry's
+    dimension."""
     name = DEFAULT_STENCIL[geometry] if name is None else name
     if name not in STENCILS:
         raise _err("Refinement.stencil", name, f"one of {tuple(STENCILS)}")
-    st = STENCILS[name]
+    st = STENCILS[name] if (name not in EVEN_STENCILS or h_eta is None) else \
+        even_stencil(name, h_eta)
     if len(st.offsets[0]) != spatial_dim(geometry):
         raise _err("Refinement.stencil", name,
                    f"a stencil for {spatial_dim(geometry)} coordinates (geometry {geometry!r}: "
@@ -349,12 +372,23 @@ def _partners_jit(state, idx, candidate, radius, distance=None):
     rad = jax.lax.stop_gradient(radius)
     rad2 = jnp.where(cand, rad * rad, -1.0)
     good = ok_pair & (ci >= 0) & (ci == cls[jj]) & (d2 < jnp.minimum(rad2[ii], rad2[jj]))
-    big = jnp.asarray(jnp.inf, d2.dtype)
-    key = jnp.where(good, d2, big)
-    best = jax.ops.segment_min(key, ii, num_segments=n)
-    pick = jnp.where(good & (key <= best[ii]), jj, n)
-    partner = jax.ops.segment_min(pick, ii, num_segments=n)     # smallest j among ties
-    partner = jnp.where(jnp.isfinite(best), partner, n).astype(jnp.int32)
+    nbits = max(1, int(n).bit_length())
+    if d2.dtype == jnp.float64 and nbits <= 24:
+        # one segment_min over an int64 key: the bits of d2 >= 0 (ordered like d2) with the
+        # low nbits replaced by j (nearest first, the smallest j among ties at 2^(nbits-52))
+        bits = jax.lax.bitcast_convert_type(jnp.maximum(d2, 0.0), jnp.int64)
+        low = jnp.int64((1 << nbits) - 1)
+        packed = (bits & ~low) | jj.astype(jnp.int64)
+        top = jnp.iinfo(jnp.int64).max
+        best = jax.ops.segment_min(jnp.where(good, packed, top), ii, num_segments=n)
+        partner = jnp.where(best < top, best & low, n).astype(jnp.int32)
+    else:
+        big = jnp.asarray(jnp.inf, d2.dtype)
+        key = jnp.where(good, d2, big)
+        best = jax.ops.segment_min(key, ii, num_segments=n)
+        pick = jnp.where(good & (key <= best[ii]), jj, n)
+        partner = jax.ops.segment_min(pick, ii, num_segments=n)     # smallest j among ties
+        partner = jnp.where(jnp.isfinite(best), partner, n).astype(jnp.int32)
     ar = jnp.arange(n, dtype=jnp.int32)
     back = partner[jnp.clip(partner, 0, n - 1)]
     mutual = (partner < n) & (back == ar) & (ar < partner)
@@ -552,13 +586,14 @@ class PassInfo(NamedTuple):
 
 
 def refine_pass(ref: Refinement, state: State, loc: Local, idx, *, geometry: str, domain,
-                masses, kinetic, h_cap=None, distance=None):
+                masses, kinetic, h_cap=None, distance=None, h_eta=None):
     """One pass: merge candidates (h < merge_below h_t, mutual nearest same-species neighbours
     within merge_radius h on the pair list ``idx``), then split candidates (h > split_above h_t
     whose stencil fits the domain). Merged h is capped at min(h_max, h_cap) (h_cap: what the
     neighbour list's cutoff covers); distance: the pair distances of ``idx`` when known (see
-    :func:`merge_partners`). Returns (state, PassInfo). jit-able."""
-    st = stencil_for(geometry, ref.stencil)
+    :func:`merge_partners`); h_eta: Solver.h_eta (an even stencil's eps). Returns (state,
+    PassInfo). jit-able."""
+    st = stencil_for(geometry, ref.stencil, h_eta)
     h_t = jax.lax.stop_gradient(target_h(ref, loc))
     h = jax.lax.stop_gradient(state.h)
     eligible = state.alive

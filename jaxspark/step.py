@@ -974,49 +974,54 @@ def _adapt_h(scene, state, nbrs):
     return state._replace(h=jnp.where(state.alive, h, state.h))
 
 
-def _refine(scene, state, params, nbrs, env):
-    """Every ``refinement.every`` steps, one refinement pass (jaxspark.refine.refine_pass) on
-    the environment ``env`` of ``state``; when it changed particles, the neighbour list is
-    rebuilt and the environment recomputed. Returns (state, nbrs, env, capacity overflow)."""
+def _refine(scene, start, state, active, nbrs, env):
+    """Every ``refinement.every`` steps, at the end of an active step, one refinement pass
+    (jaxspark.refine.refine_pass) on the step's result ``state``: criteria from the environment
+    ``env`` of the step's start ``start`` (|E|, densities: a particle's own values, one step
+    old; Region criteria at the new positions), merge pairs from env's pair distances. When it
+    changed particles the list is marked for a rebuild (reference positions of the living set
+    one skin away), which the next step's list update does before its adapt_h and environment: the
+    pass step computes no second environment. Returns (state, nbrs, capacity overflow)."""
     ref = scene.solver.refinement
     if ref is None or nbrs is None:
-        return state, nbrs, env, jnp.asarray(False)
+        return state, nbrs, jnp.asarray(False)
     import dataclasses
 
     from . import refine
     from .kernels import get_kernel
 
     n = state.positions.shape[0]
-    idx = _pairs(nbrs)
-    dens = env.densities[jnp.arange(n), state.species]
+    idx = _pairs(env.nbrs)
+    dens = env.densities[jnp.arange(n), start.species]
     h_cap = min(ref.h_max, nbrs.cutoff / get_kernel(scene.solver.sph_kernel).support)
     kinetic = tuple(s.transport.motion == "momentum" for s in scene.species)
 
     def run_pass(st):
-        grad = (refine.grad_ratio(st.positions, dens, st.species, st.alive, idx)
+        grad = (refine.grad_ratio(start.positions, dens, start.species, start.alive, idx)
                 if refine.needs_gradient(ref) else None)
         loc = refine.Local(st.positions, env.E_abs, dens, grad,
                            jnp.full((n,), scene.gas.number_density, st.positions.dtype))
         new, info = refine.refine_pass(ref, st, loc, idx, geometry=scene.geometry,
                                        domain=scene.domain, masses=scene.masses,
                                        kinetic=kinetic, h_cap=h_cap,
-                                       distance=None if env.pairs is None else env.pairs.r)
+                                       distance=None if env.pairs is None else env.pairs.r,
+                                       h_eta=float(scene.solver.h_eta))
         return new, info.overflow, (info.n_split + info.n_merged) > 0
 
     def skip(st):
         return st, jnp.asarray(False), jnp.asarray(False)
 
-    due = jax.lax.stop_gradient((state.step % int(ref.every)) == 0)
+    due = jax.lax.stop_gradient(((start.step % int(ref.every)) == 0) & active)
     new, overflow, changed = jax.lax.cond(due, run_pass, skip, state)
-    def rebuild(nb):  # forced (a daughter may sit within skin / 2 of its slot's old place)
-        ref_pos = jnp.where(new.alive[:, None], jnp.inf, nb.reference_positions)
-        return _update_neighbors(dataclasses.replace(nb, reference_positions=ref_pos),
-                                 new.positions, new.alive, _neighbor_radius(scene, new.h))
-
-    nbrs = jax.lax.cond(changed, rebuild, lambda nb: nb, nbrs)
-    env = jax.lax.cond(changed, lambda s: environment(scene, s, params, nbrs),
-                       lambda s: env._replace(nbrs=nbrs), new)
-    return new, nbrs, env, overflow
+    # a daughter may sit within skin / 2 of its slot's old place: force the next rebuild by
+    # a reference one skin away on every axis (finite: a step the guard reverts leaves these
+    # slots dead, held at their reference, inside the box)
+    skin = jnp.broadcast_to(jnp.asarray(nbrs.particle_skin, new.positions.dtype), (n,))
+    ref_pos = jnp.where(changed & new.alive[:, None],
+                        jax.lax.stop_gradient(new.positions) + skin[:, None],
+                        nbrs.reference_positions)
+    nbrs = dataclasses.replace(nbrs, reference_positions=ref_pos)
+    return new, nbrs, overflow
 
 
 def make_step_fn(scene: Scene):
@@ -1028,7 +1033,6 @@ def make_step_fn(scene: Scene):
         nbrs = _maybe_update(scene, nbrs, state.positions, state.alive, state.h)
         state = _adapt_h(scene, state, nbrs)
         env0 = environment(scene, state, params, nbrs)
-        state, nbrs, env0, capacity_overflow = _refine(scene, state, params, nbrs, env0)
         limits = dt_limits(scene, state, env0, params, t_stop)
         limiter = jnp.argmin(limits).astype(jnp.int32)
         dt = limits[limiter]
@@ -1059,6 +1063,7 @@ def make_step_fn(scene: Scene):
         new = new._replace(time=jnp.where(active, state.time + dt, state.time),
                            step=state.step + active.astype(state.step.dtype))
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, state)
+        new, nbrs, capacity_overflow = _refine(scene, state, new, active, nbrs, env0)
         ledger = {k: jnp.where(active, v, jnp.zeros_like(v)) for k, v in ledger.items()}
         overflow = jnp.asarray(False) if nbrs is None else _overflowed(nbrs)
         spawn_flags = {k: jnp.where(active, v, jnp.zeros_like(v)) for k, v in spawn_flags.items()}

@@ -5,12 +5,13 @@
 Scene: gaussian-drift (2d, drift + diffusion through SPH, neighbour list, adaptive h) with
 about n particles and 50 % spare slots; a Region asks for h / 2 over the central tenth of the
 particles (split), h_max = 3 h0 elsewhere (merge candidates everywhere else). Timed, jitted,
-interleaved (plain step, pass, step with the pass hooked in, repeated): 1. one step of the scene
-without refinement; 2. jaxspark.refine.refine_pass alone (criteria, merge pairing, merge, split; a Region criterion: no density-gradient pass)
-on that state; 3. one step with Refinement(every=1) (pass + list rebuild + environment
-recomputed); 4. one plain step on the refined state (the step with the pass runs on it). The
-pass runs every ``Refinement.every`` steps; the amortised cost is
-(3 - 1) / every.
+interleaved (repeated, best of): 1. one step of the scene without refinement (fresh list: no
+rebuild); 2. jaxspark.refine.refine_pass alone (criteria, merge pairing, merge, split; a Region
+criterion: no density-gradient pass) on that state; 3. one step with Refinement(every=1) (the
+pass at the step's end; it marks the list, which the next step rebuilds); 4. "rebuild": the
+list rebuild alone that a pass forces on the next step (the neighbour update with every
+reference moved). The pass runs every ``Refinement.every`` steps: its amortised cost is
+(pass + rebuild) / every, against a step.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--skip-refined-step", action="store_true",
+    ap.add_argument("--skip-refined-step", action="store_true", default=True,
                     help="leave out the plain step on the refined state (its h not yet adapted: "
                          "many pairs, slow)")
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "benchmarks", "refine_speed.json"))
@@ -70,7 +71,16 @@ def main(argv=None):
                                   masses=plain.masses, kinetic=kinetic,
                                   distance=env.pairs.r)   # as the step does
 
-    fns = {"step": lambda: sp.step(state, params, nb),
+    from jaxspark.step import _neighbor_radius, _update_neighbors
+
+    @jax.jit
+    def rebuild(st, nb):
+        far = jnp.where(st.alive[:, None], st.positions + nb.particle_skin[:, None],
+                        nb.reference_positions)
+        return _update_neighbors(dataclasses.replace(nb, reference_positions=far),
+                                 st.positions, st.alive, _neighbor_radius(plain, st.h))
+
+    fns = {"step": lambda: sp.step(state, params, nb), "rebuild": lambda: rebuild(state, nb),
            "pass": lambda: one_pass(state, env, nb.idx),
            "step_with_pass": lambda: sh.step(state, params, nb)}
     if not args.skip_refined_step:
@@ -91,13 +101,16 @@ def main(argv=None):
            "device": str(jax.devices()[0]), "repeat": args.repeat, "seconds_best": best,
            "seconds_all": times, "n_split": int(info.n_split), "n_merged": int(info.n_merged),
            "pass_over_step": best["pass"] / best["step"],
+           "rebuild_over_step": best["rebuild"] / best["step"],
+           "pass_and_rebuild_over_step": (best["pass"] + best["rebuild"]) / best["step"],
            "hooked_over_step_minus_1": best["step_with_pass"] / best["step"] - 1.0,
            "hooked_over_step_on_refined_minus_1":
                best["step_with_pass"] / best["step_on_refined"] - 1.0
                if "step_on_refined" in best else None,
            "note": "CPU timings on a shared 2-core machine (other jobs running); interleaved, "
-                   "best of repeat. The pass runs every Refinement.every steps: its amortised "
-                   "share is hooked_over_step_minus_1 / every."}
+                   "best of repeat. The pass runs at the end of every Refinement.every-th step "
+                   "and forces the next step's list rebuild: its amortised share of a step is "
+                   "pass_and_rebuild_over_step / every."}
     print(json.dumps({k: v for k, v in out.items() if k != "seconds_all"}, indent=1))
     with open(args.out, "w") as f:
         json.dump(out, f, indent=1)

@@ -31,7 +31,41 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5, region=None):
+def resampled_start(sc, ref, s0, sigma0):
+    """The initial state split once where ``ref``'s Region asks (the package's split), then each
+    daughter's count set from the initial Gaussian at its own place, c_j = lambda_j c_p
+    n0(x_j) / n0(x_p) (its share of the parent's cell times the density there), rescaled to the
+    lattice's total: the start a uniformly fine run gets, on the refined particles."""
+    import numpy as np
+
+    from jaxspark import capacity, refine
+
+    k = refine.stencil_for(sc.geometry, ref.stencil, sc.solver.h_eta).k
+    st = refine.track_lineage(capacity.grow(s0, float(k) + 0.01))
+    loc = refine.Local(st.positions, None, None, None, None)
+    h_t = np.asarray(refine.target_h(ref, loc))
+    mask = np.asarray(st.h) > ref.split_above * h_t
+    st, over = refine.split(st, mask, geometry=sc.geometry,
+                            stencil=refine.stencil_for(sc.geometry, ref.stencil, sc.solver.h_eta),
+                            domain=sc.domain)
+    assert not bool(over)
+    a = np.asarray(st.alive)
+    lin = np.asarray(st.lineage)
+    x = np.asarray(st.positions)
+    par = np.where(lin[:, 1] >= 0, lin[:, 1], np.arange(len(a)))
+    xp = np.asarray(s0.positions)[np.clip(par, 0, s0.n_particles - 1)]
+    n0 = lambda y: np.exp(-np.sum(y**2, axis=1) / (2 * sigma0**2))  # noqa: E731 (centre 0)
+    c = np.asarray(st.counts) * n0(x) / n0(xp)
+    c = np.where(a, c, 0.0)
+    total = float(np.sum(np.asarray(s0.counts)[np.asarray(s0.alive)]))
+    c = c * total / c[a].sum()
+    import jax.numpy as jnp
+
+    return st._replace(counts=jnp.asarray(c), lineage=None)
+
+
+def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5, region=None,
+            stencil=None, resample=False):
     import jax.numpy as jnp
     import numpy as np
 
@@ -51,10 +85,11 @@ def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5, region
         lo, hi = ((-w, -w), (w, w)) if region is None else (
             tuple(v * sigma0 for v in region[0]), tuple(v * sigma0 for v in region[1]))
         ref = refine.Refinement(criteria=(refine.Region(lo, hi, 0.5 * h0),),
-                                h_min=0.1 * h0, h_max=1.5 * h0, every=10)
+                                h_min=0.1 * h0, h_max=1.5 * h0, every=10, stencil=stencil)
         sc = dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, refinement=ref))
+    start = resampled_start(sc, ref, s0, sigma0) if (refined and resample) else None
     t = time.perf_counter()
-    res = jaxspark.simulate(sc, t_end=t_end)
+    res = jaxspark.simulate(sc, t_end=t_end, state=start)
     wall = time.perf_counter() - t
     st = res.state
     stp = make_step(dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, refinement=None)))
@@ -77,7 +112,11 @@ def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5, region
     n_sum = np.sum(c_[None] * 10 / (7 * np.pi) / h_[None] ** 2 * f, axis=1)
     err = float(np.sqrt(np.mean((n_sum - n_ref[m]) ** 2)) / n_ref.max())
     return {"n_per_axis": n_per_axis, "refined": refined, "density": sc.solver.density_form,
-            "region_sigmas": (region_sigmas if region is None else region) if refined else None, "n_alive": int(alive.sum()),
+            "region_sigmas": (region_sigmas if region is None else region) if refined else None,
+            "stencil": (stencil or refine.DEFAULT_STENCIL[sc.geometry]) if refined else None,
+            "start": ("resampled on the refined particles" if resample else "split coarse lattice")
+            if refined else "lattice",
+            "n_alive": int(alive.sum()),
             "n_slots": int(len(alive)), "density_error": err,
             "density_error_step_estimate": err_step, "steps": int(res.n_steps),
             "wall_s": wall}
@@ -85,13 +124,23 @@ def run_one(n_per_axis, refined, t_frac, density=None, region_sigmas=1.5, region
 
 PATH_REGION = ((-4.5, -14.5), (4.5, 4.5))   # in sigma0
 
-#: (name, refined, Solver.density, region (None: centre), label, marker)
-SERIES = (("uniform", False, "particle", None, "uniform lattice", "o-"),
-          ("uniform_cw", False, "count_weighted", None, "uniform, count-weighted V", "o--"),
-          ("centre", True, "particle", None, "refined centre", "s-"),
-          ("centre_cw", True, "count_weighted", None, "refined centre, count-weighted V", "s--"),
-          ("path", True, "particle", PATH_REGION, "refined path", "D-"),
-          ("path_cw", True, "count_weighted", PATH_REGION, "refined path, count-weighted V", "D--"))
+#: (name, refined, Solver.density, region (None: centre), stencil (None: default), resample the
+#: start on the refined particles, label, marker)
+SERIES = (("uniform", False, "particle", None, None, False, "uniform lattice", "o-"),
+          ("uniform_cw", False, "count_weighted", None, None, False,
+           "uniform, count-weighted V", "o--"),
+          ("centre", True, "particle", None, None, False, "refined centre (hex7)", "s-"),
+          ("centre_cw", True, "count_weighted", None, None, False,
+           "refined centre (hex7), count-weighted V", "s--"),
+          ("path", True, "particle", PATH_REGION, None, False, "refined path (hex7)", "D-"),
+          ("path_cw", True, "count_weighted", PATH_REGION, None, False,
+           "refined path (hex7), count-weighted V", "D--"),
+          ("path_even", True, "particle", PATH_REGION, "square4", False,
+           "refined path (square4)", "^:"),
+          ("path_even_start", True, "particle", PATH_REGION, "square4", True,
+           "refined path (square4), start sampled fine", "^-"),
+          ("path_start", True, "particle", PATH_REGION, None, True,
+           "refined path (hex7), start sampled fine", "D:"))
 
 
 def _series_of(row):
@@ -105,6 +154,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--series", nargs="*", choices=[s[0] for s in SERIES])
+    ap.add_argument("--sizes", nargs="*", type=int, help="lattice sizes of the series run")
     ap.add_argument("--plot-only", action="store_true", help="redraw the figure from the JSON")
     args = ap.parse_args(argv)
     import jax
@@ -122,7 +172,7 @@ def main(argv=None):
         with open(path_json) as f:
             rows = [dict(r, series=_series_of(r)) for r in json.load(f)["runs"]
                     if _series_of(r) not in wanted]
-    for name, refined, density, region, _, _ in SERIES:
+    for name, refined, density, region, stencil, resample, _, _ in SERIES:
         if name not in wanted:
             continue
         sizes = coarse if refined else uniform
@@ -130,8 +180,11 @@ def main(argv=None):
             sizes = sizes[:3]
         if name.startswith("path"):
             sizes = sizes[:2]
+        if args.sizes:
+            sizes = args.sizes
         for n in sizes:
-            rows.append(dict(run_one(n, refined, t_frac, density=density, region=region),
+            rows.append(dict(run_one(n, refined, t_frac, density=density, region=region,
+                                     stencil=stencil, resample=resample),
                              series=name))
             print(rows[-1], flush=True)
     out = {"scene": "gaussian-drift (2d)", "t_end_fraction_of_default": t_frac, "runs": rows,
@@ -147,7 +200,7 @@ def main(argv=None):
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     for ax, key, what in ((axes[0], "density_error", "sum_j c_j W(x_k - x_j, h_j)"),
                           (axes[1], "density_error_step_estimate", "the step's own density")):
-        for name, _, _, _, lab, mk in SERIES:
+        for name, _, _, _, _, _, lab, mk in SERIES:
             r = sorted((x for x in rows if x["series"] == name), key=lambda x: x["n_alive"])
             if r:
                 ax.loglog([x["n_alive"] for x in r], [x[key] for x in r], mk, label=lab)

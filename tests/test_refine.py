@@ -387,3 +387,29 @@ def test_lineage_through_split_merge_and_h5md(tmp_path):
     assert tr.particles["lineage"].shape == (2, 40, 2)
     assert np.array_equal(tr.particles["lineage"][1], np.asarray(s2.lineage))
     assert np.array_equal(np.asarray(tr.state(1).lineage), np.asarray(s2.lineage))
+
+
+@pytest.mark.parametrize("name,geometry", [("line2", "1d"), ("square4", "2d"), ("cube8", "3d")])
+def test_even_stencil_splits_a_lattice_into_the_half_spacing_lattice(name, geometry):
+    """An even stencil on a lattice of spacing a with h = h_eta a: the daughters form the
+    lattice of spacing a / 2 (offset a / 4), each with 2^-D of the counts and h = h_eta a / 2."""
+    d = {"1d": 1, "2d": 2, "3d": 3}[geometry]
+    a, h_eta = 2e-6, 1.3
+    ax = np.arange(4.0) * a
+    pos = np.stack(np.meshgrid(*[ax] * d, indexing="ij"), -1).reshape(-1, d)
+    st = capacity.grow(make_state(pos, np.full(len(pos), 8.0), geometry=geometry, h=h_eta * a),
+                       2.0**d + 0.01)
+    stencil = refine.stencil_for(geometry, name, h_eta)
+    new, over = refine.split(st, st.alive, geometry=geometry, stencil=stencil)
+    assert not bool(over)
+    al = np.asarray(new.alive)
+    x = np.asarray(new.positions)[al]
+    fine = np.arange(-1, 2 * len(ax) - 1) * (a / 2) + a / 4     # a / 4 + k a / 2
+    want = np.stack(np.meshgrid(*[fine] * d, indexing="ij"), -1).reshape(-1, d)
+    key = lambda y: np.round(y / (a / 4)).astype(int)           # noqa: E731 (quarter spacing)
+    assert sorted(map(tuple, key(x))) == sorted(map(tuple, key(want)))
+    assert np.allclose(x, key(x) * (a / 4), rtol=0, atol=1e-12 * a)
+    assert np.allclose(np.asarray(new.counts)[al], 8.0 / 2**d, rtol=1e-14)
+    assert np.allclose(np.asarray(new.h)[al], h_eta * a / 2, rtol=1e-14)
+    with pytest.raises(ValueError, match="Refinement.stencil"):
+        refine.stencil_for("2d" if d != 2 else "3d", name)
