@@ -15,7 +15,12 @@ Gaussian n(x, t) = N / (2 pi s^2) exp(-|x - c|^2 / (2 s^2)), s^2 = sigma0^2 + 2 
 rms, with the count-weighted SPH sum sum_j c_j W(|x_k - x_j|, h_j) ("density_error", plotted) and
 with the step's own density of the run's Solver.density ("..._step_estimate"); x axis: live
 particles at the end. Each series with Solver.density "particle" (V_k = 1 / N_k) and
-"count_weighted" (V_k = |c_k| / sum_j |c_j| W_kj), uniform and refined.
+"count_weighted" (V_k = |c_k| / sum_j |c_j| W_kj), uniform and refined. Stencils: hex7
+(default, Vacondio et al. 2013) and square4 (even: daughters on the half-spacing lattice).
+Starts: the coarse lattice split by the run's first pass (its daughters carry their parent's
+coarse sample of the Gaussian), or "start sampled fine" (:func:`resampled_start`: the same
+split, each daughter's count from the Gaussian at its own place, as a uniformly fine lattice
+samples it). The figure shows :data:`PLOTTED`; the JSON keeps every series run.
 """
 
 from __future__ import annotations
@@ -143,6 +148,10 @@ SERIES = (("uniform", False, "particle", None, None, False, "uniform lattice", "
            "refined path (hex7), start sampled fine", "D:"))
 
 
+#: the series the figure shows (the JSON keeps every series run)
+PLOTTED = ("uniform", "path", "path_even", "path_start", "path_even_start")
+
+
 def _series_of(row):
     if "series" in row:
         return row["series"]
@@ -201,6 +210,8 @@ def main(argv=None):
     for ax, key, what in ((axes[0], "density_error", "sum_j c_j W(x_k - x_j, h_j)"),
                           (axes[1], "density_error_step_estimate", "the step's own density")):
         for name, _, _, _, _, _, lab, mk in SERIES:
+            if name not in PLOTTED:
+                continue
             r = sorted((x for x in rows if x["series"] == name), key=lambda x: x["n_alive"])
             if r:
                 ax.loglog([x["n_alive"] for x in r], [x[key] for x in r], mk, label=lab)
