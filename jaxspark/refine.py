@@ -15,6 +15,13 @@ scripts/refine_stencils.py -> docs/benchmarks/refine.json):
 | hex7    | 2d, axisym | centre + hexagon          | 0.4   | 0.9   | 0.1787        | 0.86 %                |
 | cube9   | 3d         | centre + 8 cube corners   | 0.325 | 0.95  | 0.0556        | 0.98 %                |
 
+| line2, square4, cube8 | 1d, 2d/axisym, 3d | 2^D at the sub-cell centres | sqrt(D) / (4 h_eta) | 0.5 | 2^-D | - |
+
+The even stencils put the daughters at the centres of the 2^D sub-cells of the parent's cell
+(h / h_eta wide): a split lattice becomes the half-spacing lattice, so once ``adapt_h`` sets
+h -> h / 2 the density is as smooth as an unsplit lattice's (a fully split lattice: 0.02 % rms
+against hex7's 6.2 %, whose daughters of neighbouring parents then sit 0.04 spacing apart; on a
+disordered cloud neither helps, 35-38 % rms; docs/benchmarks/refinement_convergence.json).
 hex7 is Vacondio et al.'s (2013) choice (the script reproduces their centre weight): on a
 lattice it changes the density 3x less than the single-particle optimum of the script's table
 (0.04 % against 0.14 %). The others are the table's optimum with every daughter carrying
