@@ -32,7 +32,7 @@ __all__ = ["Boundary", "SIDE_KINDS", "side_names"]
 
 SIDE_KINDS = ("dirichlet", "neumann", "open", "periodic")
 
-_COORDS = {"3d": ("x", "y", "z"), "2d": ("x", "y"), "axisym": ("r", "z")}
+_COORDS = {"3d": ("x", "y", "z"), "2d": ("x", "y"), "axisym": ("r", "z"), "1d": ("x",)}
 
 
 def side_names(geometry: str) -> tuple:

@@ -42,6 +42,7 @@ import numpy as np
 
 from ..kernels import get_kernel
 from ..units import EPS0
+from . import mesh_box as _box
 from .boundary import Boundary
 
 __all__ = [
@@ -94,6 +95,15 @@ def check_solver_support(boundary: Boundary) -> None:
             f"method='mesh': geometry {boundary.geometry!r} is not supported by the mesh solver yet "
             f"(supported: {list(_GEOMETRIES)}); use method='direct' or 'tree' (free space)"
         )
+    if boundary.geometry == "axisym":
+        bad = [n for n, k, _ in boundary.sides if k in ("open", "periodic")]
+        if bad:
+            raise ValueError(
+                f"method='mesh': side(s) {bad} are open / periodic, which the axisymmetric mesh does not solve (no "
+                "fast free-space ring convolution). For free space use method='direct' or 'tree' (ring sums); for "
+                "a bounded problem give Dirichlet z planes and a Neumann / Dirichlet r_max (a finite box: make it "
+                "several times the charge's extent and measure the wall effect)"
+            )
     c0, c1 = boundary.coords
     for (kind, _), name in zip(boundary.axis_sides(1), (f"{c1}_min", f"{c1}_max")):
         if kind != "dirichlet":
@@ -111,6 +121,8 @@ def check_solver_support(boundary: Boundary) -> None:
 
 def mesh_coordinates(boundary: Boundary, mesh) -> tuple:
     """(x0 cell centres (n0,), x1 nodes (n1 + 1,)) in m (numpy)."""
+    if _box.handles(boundary):
+        return _box.mesh_coordinates(boundary, mesh)
     (lo0, hi0), (lo1, hi1) = boundary.box
     n0, n1 = mesh
     d0, d1 = (hi0 - lo0) / n0, (hi1 - lo1) / n1
@@ -616,6 +628,10 @@ def electric_field(positions, charges, *, boundary: Boundary, mesh, kernel: str 
     space, only its images in the walls do. h_max: static bound on h (needed when h is traced).
     mask (N,) bool: dead particles carry no charge. Works under jit / vmap / grad.
     """
+    if _box.handles(boundary):
+        _check_geometry_arg(geometry, boundary)
+        return _box.electric_field(positions, charges, boundary=boundary, mesh=mesh, kernel=kernel, h=h, h_max=h_max,
+                                   mask=mask, kernels=MESH_KERNELS)
     return _at_particles(positions, charges, boundary, mesh, kernel, h, h_max, mask, geometry)[1]
 
 
@@ -623,6 +639,10 @@ def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: 
                        h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
     """Potential at each particle (N,) [V]: the kernel-weighted mesh potential (own charge and
     electrodes included; see ``electric_field``)."""
+    if _box.handles(boundary):
+        _check_geometry_arg(geometry, boundary)
+        return _box.electric_potential(positions, charges, boundary=boundary, mesh=mesh, kernel=kernel, h=h,
+                                       h_max=h_max, mask=mask, kernels=MESH_KERNELS)
     return _at_particles(positions, charges, boundary, mesh, kernel, h, h_max, mask, geometry)[0]
 
 
@@ -651,6 +671,10 @@ def field_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: s
              target_h=None, h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
     """Field (M, 2) [V/m] at target points inside the box: bilinear interpolation of the mesh
     field, or the kernel-weighted sum with smoothing length ``target_h`` (as at particles)."""
+    if _box.handles(boundary):
+        _check_geometry_arg(geometry, boundary)
+        return _box.field_at(targets, positions, charges, boundary=boundary, mesh=mesh, kernel=kernel, h=h,
+                             target_h=target_h, h_max=h_max, mask=mask, kernels=MESH_KERNELS)
     _check_geometry_arg(geometry, boundary)
     layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
     t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
@@ -662,6 +686,10 @@ def field_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: s
 def potential_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
                  target_h=None, h_max: Optional[float] = None, mask=None, geometry: Optional[str] = None):
     """Potential (M,) [V] at target points (see ``field_at``)."""
+    if _box.handles(boundary):
+        _check_geometry_arg(geometry, boundary)
+        return _box.potential_at(targets, positions, charges, boundary=boundary, mesh=mesh, kernel=kernel, h=h,
+                                 target_h=target_h, h_max=h_max, mask=mask, kernels=MESH_KERNELS)
     _check_geometry_arg(geometry, boundary)
     layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
     t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
@@ -695,6 +723,8 @@ def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
     source (n0, n1 + 1) on the mesh points (``mesh_coordinates``; wall-node values unused);
     lam >= 0 [1/m] (traced allowed). lam = 0 is Poisson. Linear, differentiable in source and lam.
     """
+    if _box.handles(boundary):
+        return _box.helmholtz_solve(source, lam, boundary=boundary, mesh=mesh)
     check_solver_support(boundary)
     boundary.check_mesh(mesh)
     layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
@@ -720,6 +750,8 @@ def poisson_solve(rho, *, boundary: Boundary, mesh):
 
 def mesh_field(phi, *, boundary: Boundary, mesh):
     """(E0, E1) = -grad phi on the mesh, each (n0, n1 + 1) [V/m] (second-order differences)."""
+    if _box.handles(boundary):
+        return _box.gradient(jnp.asarray(phi), _box.BoxLayout(boundary, tuple(int(m) for m in mesh)))
     layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
     return _gradient(jnp.asarray(phi), layout)
 
