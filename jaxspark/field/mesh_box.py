@@ -352,7 +352,8 @@ def solve_box(f, lam2, layout: BoxLayout, lam=None):
 def gradient(phi, layout: BoxLayout):
     """E_c = -d phi / dx_c (mesh shape each), second-order differences: central inside, ghost
     cells at Neumann / Dirichlet faces (a quadratic through the face value V), wrapped when
-    periodic, one-sided at open sides."""
+    periodic; all sides open: fourth-order central inside (phi is the cell-integrated Green's
+    function's convolution, accurate beyond second order), one-sided second order at the sides."""
     out = []
     for c in range(layout.dim):
         d = layout.spacing[c]
@@ -372,6 +373,11 @@ def gradient(phi, layout: BoxLayout):
 
             first = edge(klo, vlo, x[0], x[1], x[2], 1.0)
             last = edge(khi, vhi, x[-1], x[-2], x[-3], -1.0)
+            if klo == "open" and x.shape[0] >= 5:
+                # free space: phi is accurate to the cell integral's order, so the difference
+                # is fourth order inside (8 (phi_{i+1} - phi_{i-1}) - (phi_{i+2} - phi_{i-2})) / 12
+                inner = jnp.concatenate([inner[:1], (8.0 * inner[1:-1] - (x[4:] - x[:-4])) / 6.0, inner[-1:]],
+                                        axis=0)
             diff = jnp.concatenate([first[None], inner, last[None]], axis=0)
         out.append(jnp.moveaxis(-diff / (2.0 * d), 0, c))
     return tuple(out)
