@@ -180,6 +180,100 @@ def crossover(ns, meshes, dtype_name="float64"):
     return rows
 
 
+OPEN_SIDES = ("x_min", "x_max", "y_min", "y_max", "z_min", "z_max")
+
+
+def crossover_open3d(ns, ratios, thetas=(0.5, 1.0), n_ref=300, direct_max=20_000, dtype_name="float64"):
+    """Free space in 3d, every method at its own accuracy: particles uniform in a cube of side S
+    (an SPH-filled region, h = 1.3 (S^3 / N)^(1/3), neutral random charges). Reference: the direct
+    kernel sum (field_at) at n_ref sampled particles from all N. Methods: direct (N <= direct_max),
+    tree (theta in thetas), the all-open mesh (zero-padded FFT, Hockney-Eastwood) with spacing
+    h / ratio, the field at the particles by multilinear interpolation (single smoothing, as the
+    direct sum; the kernel-weighted interpolation smooths twice and differs at 30 % from it)."""
+    import jax
+    import jax.numpy as jnp
+
+    import jaxspark.field as jf
+    from jaxspark.field import Boundary
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    side = 1e-3
+    rows = []
+    for n in ns:
+        rng = np.random.default_rng(1)
+        pos = rng.uniform(-side / 2, side / 2, (n, 3))
+        q = rng.normal(0, 1e-15, n)
+        q -= q.mean()
+        h = 1.3 * (side**3 / n) ** (1 / 3)
+        sample = rng.choice(n, min(n_ref, n), replace=False)
+        P, Q = jnp.asarray(pos, dtype), jnp.asarray(q, dtype)
+        ref = np.asarray(jax.jit(lambda t, p, c: jf.field_at(t, p, c, geometry="3d", kernel="cubic", h=h))(
+            P[sample], P, Q))
+
+        def err(e):
+            e = np.asarray(e)[sample]
+            return float(np.sqrt(np.mean(np.sum((e - ref) ** 2, 1)) / np.mean(np.sum(ref**2, 1))))
+
+        row = {"n_particles": n, "h_m": h, "cube_side_m": side, "methods": []}
+        cands = ([("direct", {})] if n <= direct_max else []) + [("tree", {"theta": t}) for t in thetas]
+        for name, kw in cands:
+            fn = jax.jit(lambda p, c, kw=kw, name=name: jf.electric_field(p, c, geometry="3d", kernel="cubic", h=h,
+                                                                        method=name, **kw))
+            t = _time(lambda: fn(P, Q), 3)
+            row["methods"].append({"method": name, **kw, "time": t, "rel_error_rms": err(fn(P, Q))})
+        for ratio in ratios:
+            d = h / ratio
+            m = int(np.ceil((side + 4 * h) / d)) + 2
+            half = 0.5 * m * d
+            b = Boundary("3d", ((-half, half),) * 3, {s_: "open" for s_ in OPEN_SIDES})
+            fn = jax.jit(lambda p, c, b=b, m=m: jf.field_at(p, p, c, method="mesh", boundary=b, mesh=(m, m, m),
+                                                            kernel="cubic", h=h))
+            t = _time(lambda: fn(P, Q), 3)
+            row["methods"].append({"method": "mesh", "h_over_spacing": ratio, "mesh": [m] * 3, "time": t,
+                                   "rel_error_rms": err(fn(P, Q))})
+        rows.append(row)
+        print(f"open 3d N={n}: " + ", ".join(
+            f"{r['method']}{'' if 'theta' not in r else ' th=%g' % r['theta']}"
+            f"{'' if 'h_over_spacing' not in r else ' h/d=%g' % r['h_over_spacing']}: "
+            f"{r['time']['median_s']:.3f} s err {r['rel_error_rms']:.1e}" for r in row["methods"]), flush=True)
+    return rows
+
+
+def _figure_open(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(9.5, 3.8))
+    ns = [r["n_particles"] for r in rows]
+    keys = []
+    for r in rows:
+        for m in r["methods"]:
+            k = (m["method"], m.get("theta"), m.get("h_over_spacing"))
+            if k not in keys:
+                keys.append(k)
+    marks = {"direct": "o-", "tree": "s-", "mesh": "^-"}
+    for k in keys:
+        xs, ts, es = [], [], []
+        for n, r in zip(ns, rows):
+            for m in r["methods"]:
+                if (m["method"], m.get("theta"), m.get("h_over_spacing")) == k:
+                    xs.append(n)
+                    ts.append(m["time"]["median_s"])
+                    es.append(max(m["rel_error_rms"], 1e-17))
+        lab = k[0] + ("" if k[1] is None else f" theta={k[1]:g}") + ("" if k[2] is None else f" h/d={k[2]:g}")
+        ax[0].loglog(xs, ts, marks[k[0]], label=lab)
+        if k[0] != "direct":
+            ax[1].loglog(xs, es, marks[k[0]], label=lab)
+    ax[0].set(xlabel="N particles (3d, free space)", ylabel="field time (s, median, shared 2 cores)")
+    ax[1].set(xlabel="N particles (3d, free space)", ylabel="rms relative error vs direct kernel sum")
+    for a in ax:
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def _figure(rows, path):
     import matplotlib
 
@@ -214,12 +308,33 @@ def main():
     ap.add_argument("--before", type=Path, default=None)
     ap.add_argument("--crossover", type=int, nargs="*", default=None, help="N values (default none)")
     ap.add_argument("--crossover-meshes", type=int, nargs="+", default=[64, 128])  # spacing h, h / 2
+    ap.add_argument("--crossover-open", type=int, nargs="*", default=None,
+                    help="N values of the free-space 3d crossover (open mesh vs direct / tree)")
+    ap.add_argument("--crossover-open-ratios", type=float, nargs="+", default=[1.0, 2.0])
+    ap.add_argument("--only-crossover", action="store_true",
+                    help="run only the crossover section(s), keeping the rest of --out as it is")
     args = ap.parse_args()
     import jax
 
     x64 = "float64" in args.dtypes  # float32-only runs keep JAX's default 32-bit mode (faster index math)
     jax.config.update("jax_enable_x64", x64)
     machine = _machine()
+    if args.only_crossover:
+        res = json.loads(args.out.read_text()) if args.out.exists() else {}
+        if args.crossover:
+            res["crossover"] = {"machine": machine, "rows": crossover(args.crossover, args.crossover_meshes)}
+            _figure(res["crossover"]["rows"], ROOT / "docs" / "figures" / "mesh_crossover_axisym_box.png")
+        if args.crossover_open:
+            res["crossover_open_3d"] = {
+                "machine": machine, "note":
+                "free space, 3d: particles uniform in a cube, h = 1.3 (V/N)^(1/3); errors vs the direct kernel sum at "
+                "300 sampled particles; mesh = all-open Hockney-Eastwood mesh, multilinear interpolation at the "
+                "particles; float64",
+                "rows": crossover_open3d(args.crossover_open, args.crossover_open_ratios)}
+            res["crossover_open_3d"]["machine"]["load_average_end"] = os.getloadavg()
+            _figure_open(res["crossover_open_3d"]["rows"], ROOT / "docs" / "figures" / "mesh_crossover.png")
+        _bench.write_json(str(args.out), res)
+        return
     rows, before = [], []
     old = _load(args.before) if args.before else None
     for d in args.dtypes:  # interleaved: before, current, per dtype

@@ -380,9 +380,9 @@ def test_boundary_validation_errors():
     with pytest.raises(ValueError, match="Dirichlet planes"):
         nb = Boundary("axisym", box, {"r_max": "neumann", "z_min": "neumann", "z_max": 1.0})
         fm.electric_field(pos, q, boundary=nb, mesh=(100, 100), kernel="cubic", h=1e-4)
-    with pytest.raises(ValueError, match="not supported by the mesh solver"):
-        b3 = Boundary("3d", box + ((0.0, 1e-2),), {s: 0.0 for s in ("x_min", "x_max", "y_min", "y_max", "z_min", "z_max")})
-        fm.electric_field(np.zeros((1, 3)), q, boundary=b3, mesh=(10, 10, 10), kernel="cubic", h=1e-3)
+    with pytest.raises(ValueError, match="open / periodic, which the axisymmetric mesh does not solve"):
+        ob = Boundary("axisym", box, {"r_max": "open", "z_min": 0.0, "z_max": 1.0})
+        fm.electric_field(pos, q, boundary=ob, mesh=(100, 100), kernel="cubic", h=1e-4)
     with pytest.raises(ValueError, match="h_max"):
         jax.jit(lambda hh: fm.electric_field(pos, q, boundary=b, mesh=(100, 100), kernel="cubic", h=hh))(1e-4)
     with pytest.raises(ValueError, match="compact SPH kernel"):

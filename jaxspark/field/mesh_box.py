@@ -389,13 +389,11 @@ def gradient(phi, layout: BoxLayout):
 def _map_axis(idx, n, kinds):
     """Mapped index and per-point signs (charge, E normal, E tangential, phi sign, phi offset)."""
     (klo, vlo), (khi, vhi) = kinds
-    if klo == "periodic":
-        one = jnp.ones(idx.shape)
-        return jnp.mod(idx, n), one, one, one, one, jnp.zeros(idx.shape)
+    if klo == "periodic":  # signs None: all +1, no offset
+        return jnp.mod(idx, n), None, None, None, None, None
     below, above = idx < 0, idx > n - 1
     if klo == "open":
-        one = jnp.ones(idx.shape)
-        return jnp.clip(idx, 0, n - 1), one, one, one, one, jnp.zeros(idx.shape)
+        return jnp.clip(idx, 0, n - 1), None, None, None, None, None
     mapped = jnp.clip(jnp.where(below, -idx - 1, jnp.where(above, 2 * n - 1 - idx, idx)), 0, n - 1)
 
     def signs(kind, v):
@@ -423,7 +421,8 @@ def _sum_rows(x):
 
 def stencil(points, layout: BoxLayout, widths, h, kernel, bilinear: bool):
     """Stencil-major arrays (S = prod widths, M points): flat indices, weights (sum 1 over S),
-    charge signs, E signs per coordinate (tuple), phi signs, phi offsets."""
+    charge signs, E signs per coordinate (tuple), phi signs, phi offsets (each sign / offset
+    array None where every stencil point keeps +1 / 0: open and periodic sides)."""
     dim = layout.dim
     m = points.shape[0]
     dtype = points.dtype
@@ -462,27 +461,30 @@ def stencil(points, layout: BoxLayout, widths, h, kernel, bilinear: bool):
         fk = k.f(qd, dim)
         w = fk / _sum_rows(fk)[None, :]
     strides = np.cumprod((1,) + tuple(layout.mesh[::-1]))[:-1][::-1]
+
+    def prod(terms):  # product of the non-trivial (not None) sign factors, None if all trivial
+        out = None
+        for t in terms:
+            if t is not None:
+                out = t if out is None else out * t
+        return out
+
     flat = None
-    qs = None
-    ps, po = None, None
     for c in range(dim):
-        mi, sq, _, _, sp, so = maps[c]
-        t = expand(mi * int(strides[c]), c)
+        t = expand(maps[c][0] * int(strides[c]), c)
         flat = t if flat is None else flat + t
-        qs = expand(sq, c) if qs is None else qs * expand(sq, c)
-        if ps is None:
-            ps, po = expand(sp, c), expand(so, c)
-        else:  # phi_image = s_c (previous) + o_c
-            sc, oc = expand(sp, c), expand(so, c)
-            ps, po = sc * ps, sc * po + oc
+    qs = prod(expand(maps[c][1], c) if maps[c][1] is not None else None for c in range(dim))
+    ps, po = None, None
+    for c in range(dim):  # phi_image = s_c (previous) + o_c
+        if maps[c][4] is None:
+            continue
+        sc, oc = expand(maps[c][4], c), expand(maps[c][5], c)
+        ps, po = (sc, oc) if ps is None else (sc * ps, sc * po + oc)
     es = []
     for c in range(dim):
-        s = None
-        for cc in range(dim):
-            t = expand(maps[cc][2] if cc == c else maps[cc][3], cc)
-            s = t if s is None else s * t
-        es.append(s)
-    cast = lambda a: a.astype(dtype)
+        es.append(prod(expand(maps[cc][2 if cc == c else 3], cc) if maps[cc][2] is not None else None
+                       for cc in range(dim)))
+    cast = lambda a: None if a is None else a.astype(dtype)
     return flat, w, cast(qs), tuple(cast(e) for e in es), cast(ps), cast(po)
 
 
@@ -491,13 +493,17 @@ def deposit_values(points, values, h, layout: BoxLayout, widths, kernel, st=None
     st = stencil(points, layout, widths, h, kernel, False) if st is None else st
     flat, w, qs = st[:3]
     n = int(np.prod(layout.mesh))
-    amt = (values[None, :] * w * qs).reshape(-1)
+    amt = values[None, :] * w
+    amt = (amt if qs is None else amt * qs).reshape(-1)
     cells = jnp.zeros((n,), amt.dtype).at[flat.reshape(-1)].add(amt, mode="promise_in_bounds")
     return cells.reshape(layout.shape) / float(np.prod(layout.spacing))
 
 
-def gather(values, flat, w, sign, offset=None):
-    v = values.reshape(-1).at[flat].get(mode="promise_in_bounds") * sign
+def gather(values, flat, w, sign=None, offset=None):
+    """Stencil sums (M,): sum_s w (sign values[flat] + offset) (sign / offset None: 1 / 0)."""
+    v = values.reshape(-1).at[flat].get(mode="promise_in_bounds")
+    if sign is not None:
+        v = v * sign
     if offset is not None:
         v = v + offset
     return _sum_rows(v * w)
