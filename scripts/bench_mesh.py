@@ -13,8 +13,14 @@ the current one in the same process (rows "before"), with the largest difference
 docs/figures/mesh_crossover.png): no open-boundary mesh exists, so the mesh runs in a grounded,
 Neumann-walled box 8x the cloud's size around a neutral cloud, and every method's error is
 taken against the direct ring sum (free space; it includes the walls' images for the mesh).
+--crossover-open N ...: free space in 3d (``crossover_open_3d`` section and
+docs/figures/mesh_crossover.png): particles uniform in a cube, the all-open mesh (zero-padded
+FFT) at spacing h / ratio (--crossover-open-ratios) against the direct and tree sums, errors
+against the direct kernel sum at 300 sampled particles. --only-crossover: run only the
+requested crossover sections and keep the rest of --out.
 Timings on a shared 2-core machine are noisy: the load average is recorded.
 Run: python scripts/bench_mesh.py [--n 100000] [--mesh 512 512] [--repeats 5] [--dtypes float32 float64]
+     python scripts/bench_mesh.py --only-crossover --crossover-open 1000 10000 30000
 """
 
 from __future__ import annotations

@@ -627,6 +627,9 @@ def electric_field(positions, charges, *, boundary: Boundary, mesh, kernel: str 
     the mesh too: by the symmetric deposit / interpolation it exerts no force on itself in free
     space, only its images in the walls do. h_max: static bound on h (needed when h is traced).
     mask (N,) bool: dead particles carry no charge. Works under jit / vmap / grad.
+    Geometries "1d" / "3d", and "2d" boxes without Dirichlet planes on both y sides (periodic,
+    Neumann or mixed sides; all sides open = free space): the Cartesian solver
+    ``jaxspark.field.mesh_box`` (cell-centred mesh, mesh = cells per coordinate, E (N, D)).
     """
     if _box.handles(boundary):
         _check_geometry_arg(geometry, boundary)
