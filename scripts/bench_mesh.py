@@ -322,7 +322,7 @@ def main():
     args = ap.parse_args()
     import jax
 
-    x64 = "float64" in args.dtypes  # float32-only runs keep JAX's default 32-bit mode (faster index math)
+    x64 = "float64" in args.dtypes or args.only_crossover  # float32-only runs keep 32-bit mode (faster index math)
     jax.config.update("jax_enable_x64", x64)
     machine = _machine()
     if args.only_crossover:
@@ -331,12 +331,17 @@ def main():
             res["crossover"] = {"machine": machine, "rows": crossover(args.crossover, args.crossover_meshes)}
             _figure(res["crossover"]["rows"], ROOT / "docs" / "figures" / "mesh_crossover_axisym_box.png")
         if args.crossover_open:
+            old_open = res.get("crossover_open_3d", {}).get("rows", [])
             res["crossover_open_3d"] = {
                 "machine": machine, "note":
                 "free space, 3d: particles uniform in a cube, h = 1.3 (V/N)^(1/3); errors vs the direct kernel sum at "
                 "300 sampled particles; mesh = all-open Hockney-Eastwood mesh, multilinear interpolation at the "
                 "particles; float64",
                 "rows": crossover_open3d(args.crossover_open, args.crossover_open_ratios)}
+            new = {r["n_particles"] for r in res["crossover_open_3d"]["rows"]}
+            res["crossover_open_3d"]["rows"] = sorted(  # earlier rows of other N kept (one N per run is fine)
+                [r for r in old_open if r["n_particles"] not in new] + res["crossover_open_3d"]["rows"],
+                key=lambda r: r["n_particles"])
             res["crossover_open_3d"]["machine"]["load_average_end"] = os.getloadavg()
             _figure_open(res["crossover_open_3d"]["rows"], ROOT / "docs" / "figures" / "mesh_crossover.png")
         _bench.write_json(str(args.out), res)

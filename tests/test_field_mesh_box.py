@@ -381,3 +381,20 @@ def test_box_errors():
         fm.helmholtz_solve(np.zeros((16, 16)), 1.0, boundary=b2, mesh=(16, 16))
     with pytest.raises(ValueError, match="mesh shape"):
         fm.helmholtz_solve(np.zeros((16, 17)), 1.0, boundary=box3(("neumann",) * 2, ("neumann",) * 2), mesh=(16, 16, 16))
+
+
+def test_deposit_conserves_charge_and_interpolate_is_exact_for_linear():
+    """Box deposit: sum(rho) dV = total charge (mirrors at Neumann / periodic sides keep it);
+    multilinear interpolation of a linear mesh function is exact."""
+    b = box3(("periodic", "periodic"), ("neumann", "neumann"), ("neumann", "neumann"))
+    rng = np.random.default_rng(9)
+    pos = rng.uniform(0, L, (20, 3))
+    q = rng.normal(size=20)
+    rho = np.asarray(fm.deposit(pos, q, boundary=b, mesh=(12, 12, 12), kernel="cubic", h=L / 10))
+    np.testing.assert_allclose(rho.sum() * (L / 12) ** 3, q.sum(), rtol=1e-12)
+    xs = fm.mesh_coordinates(b, (12, 12, 12))
+    g = np.meshgrid(*xs, indexing="ij")
+    lin = 2.0 * g[0] - 3.0 * g[1] + g[2]
+    tg = rng.uniform(0.1 * L, 0.9 * L, (10, 3))
+    v = np.asarray(fm.interpolate(lin, tg, boundary=b, mesh=(12, 12, 12)))
+    np.testing.assert_allclose(v, 2.0 * tg[:, 0] - 3.0 * tg[:, 1] + tg[:, 2], rtol=1e-12)

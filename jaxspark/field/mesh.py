@@ -710,7 +710,11 @@ def _check_geometry_arg(geometry, boundary):
 def deposit(positions, values, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
             h_max: Optional[float] = None):
     """Density on the mesh (n0, n1 + 1) [values / m^3 in axisym (values per ring), / m^2 in 2d]:
-    each particle's value spread with its kernel weights (see the module docstring)."""
+    each particle's value spread with its kernel weights (see the module docstring; Cartesian
+    boxes: the mesh shape, per m^D)."""
+    if _box.handles(boundary):
+        return _box.deposit(positions, values, boundary=boundary, mesh=mesh, kernel=kernel, h=h, h_max=h_max,
+                            kernels=MESH_KERNELS)
     layout, kname, widths = check_mesh_args(positions, values, boundary, mesh, kernel, h, h_max, None)
     dt = _dtype(positions)
     return _deposit_jit(jnp.asarray(positions, dt), jnp.asarray(values, dt), jnp.asarray(h, dt), layout, widths, kname)
@@ -764,6 +768,9 @@ def interpolate(values, points, *, boundary: Boundary, mesh, kind: str = "scalar
     """Mesh values (n0, n1 + 1) at points (M, 2): bilinear (kernel None) or kernel-weighted with h.
 
     kind: "scalar" (a density-like field, even mirrors), "potential" (Dirichlet mirrors 2V - phi)."""
+    if _box.handles(boundary):
+        return _box.interpolate(values, points, boundary=boundary, mesh=mesh, kind=kind, kernel=kernel, h=h,
+                                h_max=h_max)
     layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
     pts = jnp.asarray(points)
     pts = pts.astype(jnp.result_type(pts, float))

@@ -63,6 +63,8 @@ __all__ = [
     "field_at",
     "potential_at",
     "helmholtz_solve",
+    "deposit",
+    "interpolate",
     "NEAR_CELLS",
 ]
 
@@ -688,3 +690,36 @@ def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
     if lv is not None and float(lv) == 0.0:
         return _solve_poisson_jit(src, layout)
     return _solve_jit(src, jnp.asarray(lam, src.dtype), layout)
+
+
+_deposit_jit = jax.jit(deposit_values, static_argnums=(3, 4, 5))
+
+
+def deposit(positions, values, *, boundary, mesh, kernel, h, h_max=None, kernels=()):
+    """Density on the mesh (mesh shape) [values / m^D]: each value spread with its kernel weights."""
+    layout, kname, widths = check_box_args(positions, values, boundary, mesh, kernel, h, h_max, None, kernels)
+    dt = jnp.result_type(positions, float)
+    return _deposit_jit(jnp.asarray(positions, dt), jnp.asarray(values, dt), jnp.asarray(h, dt), layout, widths, kname)
+
+
+def interpolate(values, points, *, boundary, mesh, kind="scalar", kernel=None, h=None, h_max=None):
+    """Mesh values (mesh shape) at points (M, D): multilinear (kernel None) or kernel-weighted
+    with h; kind "scalar" (even images) or "potential" (Dirichlet images 2V - phi)."""
+    layout = BoxLayout(boundary, tuple(int(m) for m in mesh))
+    pts = jnp.asarray(points)
+    pts = pts.astype(jnp.result_type(pts, float))
+    if kernel is None:
+        widths, bil, hh = (2,) * layout.dim, True, jnp.asarray(1.0, pts.dtype)
+    else:
+        hv = _concrete(h)
+        hm = float(np.max(hv)) if hv is not None else float(h_max)
+        widths, bil, hh = stencil_widths(layout, get_kernel(kernel).support * hm), False, jnp.asarray(h, pts.dtype)
+    return _interp_jit(jnp.asarray(values), pts, hh, layout, widths, kernel, bil, kind == "potential")
+
+
+def _interp(values, pts, hh, layout, widths, kernel, bil, potential):
+    flat, w, _, _, ps, po = stencil(pts, layout, widths, hh, kernel, bil)
+    return gather(values, flat, w, ps, po) if potential else gather(values, flat, w)
+
+
+_interp_jit = jax.jit(_interp, static_argnums=(3, 4, 5, 6, 7))
