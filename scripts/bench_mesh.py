@@ -260,7 +260,7 @@ def _figure_open(rows, path):
             if k not in keys:
                 keys.append(k)
     marks = {"direct": "o-", "tree": "s-", "mesh": "^-"}
-    for k in keys:
+    for ik, k in enumerate(keys):
         xs, ts, es = [], [], []
         for n, r in zip(ns, rows):
             for m in r["methods"]:
@@ -269,9 +269,9 @@ def _figure_open(rows, path):
                     ts.append(m["time"]["median_s"])
                     es.append(max(m["rel_error_rms"], 1e-17))
         lab = k[0] + ("" if k[1] is None else f" theta={k[1]:g}") + ("" if k[2] is None else f" h/d={k[2]:g}")
-        ax[0].loglog(xs, ts, marks[k[0]], label=lab)
+        ax[0].loglog(xs, ts, marks[k[0]], color=f"C{ik}", label=lab)
         if k[0] != "direct":
-            ax[1].loglog(xs, es, marks[k[0]], label=lab)
+            ax[1].loglog(xs, es, marks[k[0]], color=f"C{ik}", label=lab)
     ax[0].set(xlabel="N particles (3d, free space)", ylabel="field time (s, median, shared 2 cores)")
     ax[1].set(xlabel="N particles (3d, free space)", ylabel="rms relative error vs direct kernel sum")
     for a in ax:
