@@ -16,8 +16,11 @@ support, with the weights of k's kernel, w_kl = W(|x_k - x_l|, h_k) (no self pai
   at x_k (h = h_k, at the gas temperature) taken from a free slot (State.alive = False,
   jaxspark.capacity); when no slot is left ``spawn_overflow`` is set and the driver grows the
   State outside jit and recomputes the chunk (never a dropped product);
-- a consumed reactant (nu_sj < 0) from the species-s particles within k's support, weights
-  w_kl |c_l|; where there is none the event is not made (its rate had no such reactant).
+- a consumed reactant (nu_sj < 0), with f > 0, from k's companion of species s (up to its
+  count), so a reaction at a host with companions changes only the host and its companions
+  (their net charge is kept where it forms); the rest, and all with f = 0, from the species-s
+  particles within k's support, weights w_kl |c_l|; where there is none the event is not made
+  (its rate had no such reactant).
 
 So charge and every species' count close to round-off, and a reaction displaces charge by at
 most k's support radius (2 h_k for the cubic kernel); the count-weighted centroid of what it
@@ -170,26 +173,42 @@ def local_changes(scene, mech, state: State, volume, amounts, pairs):
         if nu[h, j] != 0:
             dc = dc + jnp.where(masks[h], nu[h, j] * ev[:, j], 0.0)
     coefs, targets = [], []
-    # consumed reactants off the host: from carriers within k's support, weights w |c|
+    frac = float(getattr(scene.solver, "product_companion", 0.0))
+    comp_of = {}
+
+    def comp(s):  # k's companion of species s (N where none), computed once per species
+        if s not in comp_of:
+            comp_of[s] = companions(state, pairs, masks[s], frac)
+        return comp_of[s]
+
+    # consumed reactants off the host: from k's companion (up to its count) with f > 0, the
+    # rest from carriers within k's support, weights w |c|
     for s in range(S):
         for hs in sorted({hosts[j] for j in range(R) if nu[s, j] < 0 and hosts[j] != s}):
             cons = sum(nu[s, j] * ev[:, j] for j in range(R) if hosts[j] == hs and nu[s, j] < 0)
+            cons = jnp.where(masks[hs], cons, 0.0)
+            if frac > 0:
+                cs = comp(s)
+                has_c = masks[hs] & (cs < n)
+                avail = jnp.abs(c[jnp.minimum(cs, n - 1)])
+                take = jnp.where(has_c, jnp.maximum(cons, -avail), 0.0)
+                dc = dc + jax.ops.segment_sum(take, jnp.where(has_c, cs, n), num_segments=n + 1)[:n]
+                cons = cons - take
             a_c = jnp.where(norm_c[s] > 0, cons / jnp.where(norm_c[s] > 0, norm_c[s], 1.0), 0.0)
             coefs.append(jnp.where(masks[hs], a_c, 0.0))
             targets.append((s, True))
     # products off the host: onto its companion, onto carriers within k's support, or
     # spawned at x_k
     pairs_sp = spawn_pairs(mech)
-    frac = float(getattr(scene.solver, "product_companion", 0.0))
     spawn_amount = []
     for s, hs, js in pairs_sp:
         prod = sum(nu[s, j] * ev[:, j] for j in js)
         prod = jnp.where(masks[hs], prod, 0.0)
         has = norm_w[s] > 0
         if frac > 0:
-            comp = companions(state, pairs, masks[s], frac)
-            has_c = masks[hs] & (comp < n)
-            dc = dc + jax.ops.segment_sum(jnp.where(has_c, prod, 0.0), jnp.where(has_c, comp, n),
+            cs = comp(s)
+            has_c = masks[hs] & (cs < n)
+            dc = dc + jax.ops.segment_sum(jnp.where(has_c, prod, 0.0), jnp.where(has_c, cs, n),
                                           num_segments=n + 1)[:n]
             prod = jnp.where(has_c, 0.0, prod)
             big = prod > COMPANION_SPAWN_FRACTION * jnp.abs(c)

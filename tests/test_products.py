@@ -198,3 +198,64 @@ def test_axisym_products_within_host_support():
         w = np.where(off, np.abs(d), 0.0)
         centroid = np.linalg.norm((w[:, None] * pos).sum(0) / w.sum() - x)
         assert centroid <= h, (k, centroid / h)
+
+
+def _recombining_pairs(companion):
+    """Two co-located groups of immobile sheets (h = 1e-4 m): at x = 0 electrons, M+ and M-
+    (1e13, 1.2e13, 2e12 m^-2: neutral), at x = 0.8 h M+ and M- (3e12, 1e12); reactions
+    e + M+ -> and M+ + M- -> (2e-11 m^3/s each, hosts e and M+). One step of 1e-9 s without
+    space charge (the rates then do not depend on the charges). Returns (initial, final)
+    State."""
+    mech = Mechanism((Species("e", -1, units.ELECTRON_MASS), Species("M+", 1, 28.85 * units.AMU),
+                      Species("M-", -1, 32.0 * units.AMU)),
+                     (Reaction(("e", "M+"), (), Constant(2e-11), "recombination_ei"),
+                      Reaction(("M+", "M-"), (), Constant(2e-11), "recombination_ii")),
+                     name="recombination")
+    h = 1e-4
+    pos = np.array([[0.0], [0.0], [0.0], [0.8 * h], [0.8 * h]])
+    counts = np.array([1e13, 1.2e13, 2e12, 3e12, 1e12])
+    sp = np.array([0, 1, 2, 1, 2], np.int32)
+
+    def init(scene, key):
+        return make_state(pos, counts, geometry="1d", species=sp, h=h, key=key)
+
+    imm = Transport(motion="immobile")
+    scene = Scene(name="recombining-pairs", geometry="1d", domain=((-1e-2, 1e-2),),
+                  species=(ParticleSpecies("e", -1, units.ELECTRON_MASS, imm),
+                           ParticleSpecies("M+", 1, 28.85 * units.AMU, imm),
+                           ParticleSpecies("M-", -1, 32.0 * units.AMU, imm)),
+                  initial=init, external=ExternalField.uniform((-1e6,)), space_charge=False,
+                  chemistry=mech, gas=Gas(number_density=2.5e25),
+                  solver=Solver(field_kernel=None, chemistry_method="exponential",
+                                chemistry_substeps=1, chemistry_coupling="kernel_local",
+                                product_companion=companion, dt_fixed=1e-9),
+                  t_end=1e-9)
+    st0 = scene.initial_state()
+    return st0, jaxspark.simulate(scene, n_steps=1).state
+
+
+def test_consumed_reactants_come_from_the_hosts_companions():
+    """A reaction at host k changes only k and its companions where they exist: each
+    co-located group's net charge is unchanged by recombination (e + M+ at the electrons takes
+    the M+ of the group at x = 0, M+ + M- at each M+ sheet takes its own group's M-), to
+    round-off, and charge in all is conserved. Consumed from the carriers in the host's
+    support (companion 0), the electrons' recombination takes M+ also from the sheet at
+    0.8 h and the M+ sheets' M- comes from both groups, which leaves the x = 0 group charged
+    by a few % of its electrons' loss (kernel shares, W(0.8 h) / W(0) = 0.42: ~0.10 A -
+    0.18 B_1 + 0.46 B_3 with A, B_1, B_3 the three hosts' events, ~8 % of A)."""
+    z = np.array([-1.0, 1.0, -1.0])
+    for companion in (0.25, 0.0):
+        st0, st = _recombining_pairs(companion)
+        c0, c = np.asarray(st0.counts), np.asarray(st.counts)
+        assert np.all(np.asarray(st.alive)[:5]) and np.all(c[:5] > 0)
+        q0 = z[np.asarray(st0.species)] * c0
+        q = z[np.asarray(st.species)] * np.where(np.asarray(st.alive), c, 0.0)
+        lost = c0[0] - c[0]
+        assert lost > 1e-4 * c0[0]                      # the electrons recombined
+        assert abs(q.sum() - q0.sum()) <= 1e-12 * np.abs(c0).sum()
+        group0 = q[:3].sum() - q0[:3].sum()
+        if companion:
+            assert abs(group0) <= 1e-12 * c0[1], (group0, lost)
+            assert abs(q[3:5].sum() - q0[3:5].sum()) <= 1e-12 * c0[1]
+        else:
+            assert abs(group0) > 0.02 * lost, (group0, lost)
