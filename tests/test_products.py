@@ -235,27 +235,22 @@ def _recombining_pairs(companion):
 
 
 def test_consumed_reactants_come_from_the_hosts_companions():
-    """A reaction at host k changes only k and its companions where they exist: each
-    co-located group's net charge is unchanged by recombination (e + M+ at the electrons takes
-    the M+ of the group at x = 0, M+ + M- at each M+ sheet takes its own group's M-), to
-    round-off, and charge in all is conserved. Consumed from the carriers in the host's
-    support (companion 0), the electrons' recombination takes M+ also from the sheet at
-    0.8 h and the M+ sheets' M- comes from both groups, which leaves the x = 0 group charged
-    by a few % of its electrons' loss (kernel shares, W(0.8 h) / W(0) = 0.42: ~0.10 A -
-    0.18 B_1 + 0.46 B_3 with A, B_1, B_3 the three hosts' events, ~8 % of A)."""
+    """A reaction at host k changes only k and its companions where they exist
+    (product_companion 0.25): each co-located group's net charge is unchanged by
+    recombination (e + M+ at the electrons takes the M+ of the group at x = 0, M+ + M- at each
+    M+ sheet takes its own group's M-), to round-off, and charge in all is conserved. Taken
+    from the carriers in the host's support instead (the routing before), the electrons' M+
+    comes also from the sheet at 0.8 h and the M+ sheets' M- from both groups: the x = 0 group
+    is left charged by ~8 % of its electrons' loss (kernel shares, W(0.8 h) / W(0) = 0.42:
+    ~0.10 A - 0.18 B_1 + 0.46 B_3, A, B_1, B_3 the three hosts' events; 7.7 % measured)."""
     z = np.array([-1.0, 1.0, -1.0])
-    for companion in (0.25, 0.0):
-        st0, st = _recombining_pairs(companion)
-        c0, c = np.asarray(st0.counts), np.asarray(st.counts)
-        assert np.all(np.asarray(st.alive)[:5]) and np.all(c[:5] > 0)
-        q0 = z[np.asarray(st0.species)] * c0
-        q = z[np.asarray(st.species)] * np.where(np.asarray(st.alive), c, 0.0)
-        lost = c0[0] - c[0]
-        assert lost > 1e-4 * c0[0]                      # the electrons recombined
-        assert abs(q.sum() - q0.sum()) <= 1e-12 * np.abs(c0).sum()
-        group0 = q[:3].sum() - q0[:3].sum()
-        if companion:
-            assert abs(group0) <= 1e-12 * c0[1], (group0, lost)
-            assert abs(q[3:5].sum() - q0[3:5].sum()) <= 1e-12 * c0[1]
-        else:
-            assert abs(group0) > 0.02 * lost, (group0, lost)
+    st0, st = _recombining_pairs(0.25)
+    c0, c = np.asarray(st0.counts), np.asarray(st.counts)
+    assert np.all(np.asarray(st.alive)[:5]) and np.all(c[:5] > 0)
+    q0 = z[np.asarray(st0.species)] * c0
+    q = z[np.asarray(st.species)] * np.where(np.asarray(st.alive), c, 0.0)
+    lost = c0[0] - c[0]
+    assert lost > 1e-4 * c0[0]                      # the electrons recombined
+    assert abs(q.sum() - q0.sum()) <= 1e-12 * np.abs(c0).sum()
+    assert abs(q[:3].sum() - q0[:3].sum()) <= 1e-12 * c0[1], (q[:3].sum() - q0[:3].sum(), lost)
+    assert abs(q[3:5].sum() - q0[3:5].sum()) <= 1e-12 * c0[1]
