@@ -301,8 +301,17 @@ def test_multi_scene_and_registry():
     # a few steps: finite, and every reaction conserves charge, so the total charge is unchanged
     from jaxspark import simulate
 
-    fin = simulate(sc, n_steps=3, state=st).state
+    # room up front (slots for the ~60 spawned products, a roomier pair list), so that the driver
+    # compiles the step once instead of growing the State and the list and recompiling
+    import dataclasses
+
+    from jaxspark import capacity
+
+    roomy = sc.replace(solver=dataclasses.replace(sc.solver, neighbor_capacity=3.0))
+    fin = simulate(roomy, n_steps=3, state=capacity.grow(st, 3.0)).state
     assert np.all(np.isfinite(np.asarray(fin.positions))) and np.all(np.isfinite(np.asarray(fin.counts)))
+    # the zone electrons' products found no carrier within their hosts' support: spawned
+    assert np.asarray(fin.alive).sum() > alive.sum()
     z = np.array([sp.charge_number for sp in sc.species], float)
 
     def charge(s):
