@@ -675,7 +675,8 @@ def leader_tip(*, n: int = N_DEFAULT, seed: int = 0, model: str = "net", t_end: 
     zone edge). Their avalanches grow at ~6e10 /s near the tip; with zone electrons the
     "kernel_local" coupling books each one's ions on a companion ring with the electron ring's
     own h and position (Solver.product_companion = 0.25), so the charge they make is neutral
-    where it forms. The run still runs away (~1.1 ns at n = 60; 0.2 ns without companions).
+    where it forms; consumed reactants come from the companions too. The run still runs away
+    (~1.1 ns at n = 60 before the reactant routing, 0.2 ns without companions).
     """
     if model not in ("net", "multi"):
         raise _err("model", model, "'net' (one net-charge species) or 'multi' (e, M+, M-)")
