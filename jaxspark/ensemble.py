@@ -135,7 +135,7 @@ def _allocate_common(scene: Scene, states, capacity_multiplier: float):
     """One neighbour list covering every member's positions (box and capacity)."""
     from . import neighbors
     from .kernels import get_kernel
-    from .step import neighbor_backend
+    from .step import inert_particles, neighbor_backend
 
     h_max = max(float(np.max(np.asarray(s.h))) for s in states)
     cutoff = float(get_kernel(scene.solver.sph_kernel).support * h_max)
@@ -148,6 +148,7 @@ def _allocate_common(scene: Scene, states, capacity_multiplier: float):
         skin=scene.solver.neighbor_skin * cutoff, mask=s0.alive,
         backend=neighbor_backend(scene), box_margin=span + cutoff,
         cover=tuple(s.positions for s in states[1:]),
+        inert=inert_particles(scene, s0.species),
     )
 
 

@@ -64,6 +64,9 @@ from jax_md import dataclasses as jdc  # noqa: E402
 from jax_md import partition, space  # noqa: E402
 
 from .geometry import check_geometry, spatial_dim  # noqa: E402
+from ._dispatch import synchronous_cpu_dispatch  # noqa: E402
+
+synchronous_cpu_dispatch()  # the host searches below run inside compiled chunks
 
 __all__ = [
     "NeighborList",
@@ -103,6 +106,7 @@ class NeighborList:
     jmd: the jax-md NeighborList (None for the kdtree backend).
     radius (N,) m: R_k; every pair with |x_k - x_j| < max(R_k, R_j) is present (all = cutoff
     for a scalar-cutoff list).
+    inert (N,) bool: a pair of two inert particles is never listed (all False: every pair).
     Static: cutoff (m: a scalar list lists every pair closer than this; a per-particle list
     keeps R_k <= cutoff), skin (m), box_size (tuple, m), capacity, geometry, backend,
     per_particle (R_k set from a radius array), growth (R_k = growth x the radius asked for at
@@ -118,6 +122,7 @@ class NeighborList:
     n_pairs: jax.Array
     jmd: Any
     radius: jax.Array
+    inert: jax.Array
     cutoff: float = jdc.static_field()
     skin: float = jdc.static_field()
     box_size: tuple = jdc.static_field()
@@ -246,11 +251,14 @@ def _inside_bound(box_size) -> np.ndarray:
 # =============================================================================================
 # backends: one rebuild = candidate pairs within the search radius
 # =============================================================================================
-def _filter_dead(idx: jax.Array, alive: jax.Array, n: int) -> jax.Array:
-    """Replace pairs touching a dead particle by padding N (keeps the shape)."""
-    ak = alive[jnp.minimum(idx[0], n - 1)] & (idx[0] < n)
-    aj = alive[jnp.minimum(idx[1], n - 1)] & (idx[1] < n)
-    ok = ak & aj
+def _filter_dead(idx: jax.Array, alive: jax.Array, n: int, inert=None) -> jax.Array:
+    """Replace pairs touching a dead particle, or joining two inert ones, by padding N (keeps
+    the shape)."""
+    k = jnp.minimum(idx[0], n - 1)
+    j = jnp.minimum(idx[1], n - 1)
+    ok = alive[k] & (idx[0] < n) & alive[j] & (idx[1] < n)
+    if inert is not None:
+        ok = ok & ~(inert[k] & inert[j])
     return jnp.where(ok[None, :], idx, n).astype(jnp.int32)
 
 
@@ -301,10 +309,23 @@ def _variable_pairs_host(pos, live, s):
     return live[kk[order]], live[jj[order]]
 
 
-def _pairs_host(pos, alive, s):
+def _drop_inert(k, j, inert):
+    """The pairs (k, j) (host arrays) without those joining two inert particles."""
+    if inert is None or not np.any(inert):
+        return k, j
+    keep = ~(inert[k] & inert[j])
+    return k[keep], j[keep]
+
+
+def _pairs_host(pos, alive, s, inert=None):
     """(k, j) ordered pair arrays of the live particles (alive, finite), sorted by k, with
-    |x_k - x_j| < max(S_k, S_j); one query_pairs when every live S is the same (the scalar
-    list's search, bit for bit), else :func:`_variable_pairs_host`."""
+    |x_k - x_j| < max(S_k, S_j), none joining two ``inert`` particles; one query_pairs when
+    every live S is the same (the scalar list's search, bit for bit), else
+    :func:`_variable_pairs_host`."""
+    return _drop_inert(*_all_pairs_host(pos, alive, s), inert)
+
+
+def _all_pairs_host(pos, alive, s):
     from scipy.spatial import cKDTree
 
     live = np.flatnonzero(alive & np.all(np.isfinite(pos), axis=1))
@@ -324,10 +345,11 @@ def _pairs_host(pos, alive, s):
     return _variable_pairs_host(pos, live, s)
 
 
-def _kdtree_host_var(positions, alive, search, capacity):
+def _kdtree_host_var(positions, alive, search, inert, capacity):
     pos = np.asarray(positions, dtype=np.float64)
     n = pos.shape[0]
-    kk, jj = _pairs_host(pos, np.asarray(alive, dtype=bool), np.asarray(search, np.float64))
+    kk, jj = _pairs_host(pos, np.asarray(alive, dtype=bool), np.asarray(search, np.float64),
+                         np.asarray(inert, dtype=bool))
     idx = np.full((2, capacity), n, dtype=np.int32)
     m = min(kk.size, capacity)
     idx[0, :m] = kk[:m]
@@ -335,11 +357,11 @@ def _kdtree_host_var(positions, alive, search, capacity):
     return idx, np.int32(kk.size)
 
 
-def _kdtree_rebuild_var(positions, alive, search, capacity: int):
+def _kdtree_rebuild_var(positions, alive, search, inert, capacity: int):
     out = (jax.ShapeDtypeStruct((2, capacity), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32))
-    fn = lambda p, a, r: _kdtree_host_var(p, a, r, capacity)  # noqa: E731
+    fn = lambda p, a, r, i: _kdtree_host_var(p, a, r, i, capacity)  # noqa: E731
     return jax.pure_callback(fn, out, lax.stop_gradient(positions), alive,
-                             lax.stop_gradient(search), vmap_method="sequential")
+                             lax.stop_gradient(search), inert, vmap_method="sequential")
 
 
 def _filter_far(idx: jax.Array, positions: jax.Array, search: jax.Array, n: int) -> jax.Array:
@@ -360,11 +382,12 @@ def _compact(idx: jax.Array, n: int, capacity: int):
     return padded[:, sel].astype(jnp.int32), jnp.sum(valid).astype(jnp.int32)
 
 
-def _kdtree_host(positions, alive, radius, capacity):
+def _kdtree_host(positions, alive, inert, radius, capacity):
     from scipy.spatial import cKDTree
 
     pos = np.asarray(positions, dtype=np.float64)
     alive = np.asarray(alive, dtype=bool)
+    inert = np.asarray(inert, dtype=bool)
     n = pos.shape[0]
     live = np.flatnonzero(alive & np.all(np.isfinite(pos), axis=1))
     idx = np.full((2, capacity), n, dtype=np.int32)
@@ -374,6 +397,7 @@ def _kdtree_host(positions, alive, radius, capacity):
     p = tree.query_pairs(float(radius), output_type="ndarray")
     k = live[p[:, 0]]
     j = live[p[:, 1]]
+    k, j = _drop_inert(k, j, inert)
     kk = np.concatenate([k, j])
     jj = np.concatenate([j, k])
     order = np.argsort(kk, kind="stable")
@@ -385,10 +409,10 @@ def _kdtree_host(positions, alive, radius, capacity):
     return idx, np.int32(count)
 
 
-def _kdtree_rebuild(positions, alive, radius: float, capacity: int):
+def _kdtree_rebuild(positions, alive, inert, radius: float, capacity: int):
     out = (jax.ShapeDtypeStruct((2, capacity), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32))
-    fn = lambda p, a: _kdtree_host(p, a, radius, capacity)  # noqa: E731
-    idx, count = jax.pure_callback(fn, out, lax.stop_gradient(positions), alive,
+    fn = lambda p, a, i: _kdtree_host(p, a, i, radius, capacity)  # noqa: E731
+    idx, count = jax.pure_callback(fn, out, lax.stop_gradient(positions), alive, inert,
                                    vmap_method="sequential")
     return idx, count
 
@@ -481,11 +505,13 @@ def _radii(radius, cutoff, growth: float, alive: np.ndarray, n: int):
     return cutoff, R
 
 
-def _count_host(pos, alive, s) -> int:
+def _count_host(pos, alive, s, inert=None) -> int:
     live = alive & np.all(np.isfinite(pos), axis=1)
     sl = s[live]
     if sl.size < 2:
         return 0
+    if inert is not None and np.any(inert):
+        return int(_pairs_host(pos, live, s, inert)[0].size)
     if np.all(sl == sl[0]):
         return _count_pairs_host(pos, live, float(sl[0]))
     return int(_pairs_host(pos, live, s)[0].size)
@@ -507,6 +533,7 @@ def allocate(
     min_capacity: int = 0,
     cover: Sequence = (),
     min_candidates: int = 0,
+    inert=None,
 ) -> NeighborList:
     """Build a neighbour list on the host (not jit-able; shapes depend on the data).
 
@@ -526,6 +553,8 @@ def allocate(
     A per-particle jax_md list sizes its cells and its candidate list by the largest S (the
     jax-md list's capacity, at least ``min_candidates``), drops the farther pairs at each
     rebuild and compacts the rest into ``idx`` (capacity: the per-particle pair count).
+    inert (N,) bool: pairs joining two inert particles are left out (capacity and sums; None:
+    none inert); ``update`` keeps the list's ``inert`` unless given a new one.
     """
     check_geometry(geometry)
     backend = resolve_backend(backend)
@@ -547,6 +576,10 @@ def allocate(
     if not capacity_multiplier >= 1.0:
         raise ValueError(f"capacity_multiplier: expected a number >= 1, got {capacity_multiplier!r}")
     pos, alive = _validate_positions(positions, geometry, mask)
+    n = pos.shape[0]
+    inert_np = np.zeros(n, bool) if inert is None else np.asarray(inert, bool)
+    if inert_np.shape != (n,):
+        raise ValueError(f"inert: expected shape ({n},) (one flag per particle), got {inert_np.shape}")
     sets = [pos]
     for i, c in enumerate(cover):
         cp, _ = _validate_positions(c, geometry, alive, name=f"cover[{i}]")
@@ -568,21 +601,22 @@ def allocate(
     radius_j = jnp.asarray(R, dtype)
 
     if backend == "kdtree":
-        need = max(_count_host(s, alive, S) for s in sets)
+        need = max(_count_host(s, alive, S, inert_np) for s in sets)
         capacity = _int_ladder(max(need * capacity_multiplier, min_capacity, _MIN_CAPACITY),
                                _MIN_CAPACITY)
         ref = jnp.asarray(pos, dtype)
         alive_j = jnp.asarray(alive)
+        inert_j = jnp.asarray(inert_np)
         if per_particle:
             idx, count = _kdtree_rebuild_var(ref, alive_j, _search(radius_j, skin, skin_fraction),
-                                             capacity)
+                                             inert_j, capacity)
         else:
-            idx, count = _kdtree_rebuild(ref, alive_j, s_max, capacity)
+            idx, count = _kdtree_rebuild(ref, alive_j, inert_j, s_max, capacity)
         return NeighborList(
             idx=idx, reference_positions=ref, origin=jnp.zeros((d,), dtype),
             capacity_overflow=count > capacity, out_of_box=jnp.asarray(False),
             n_rebuilds=jnp.asarray(0, jnp.int32), n_pairs=count, jmd=None, radius=radius_j,
-            box_size=tuple([math.inf] * d), capacity=capacity, **statics,
+            inert=inert_j, box_size=tuple([math.inf] * d), capacity=capacity, **statics,
         )
 
     origin, box = _choose_box(sets, alive, geometry, s_max, box_margin)
@@ -626,10 +660,11 @@ def allocate(
             break
         capacity = _int_ladder(capacity + 1, _MIN_CAPACITY)
         cell_cap = None if cell_cap is None else _int_ladder(cell_cap + 1, 1)
-    idx = _filter_dead(jmd.idx, alive_j, n)
+    inert_j = jnp.asarray(inert_np)
+    idx = _filter_dead(jmd.idx, alive_j, n, inert_j)
     over = jnp.asarray(jmd.did_buffer_overflow, bool)
     if per_particle:
-        need = max(_count_host(s, alive, S) for s in sets)
+        need = max(_count_host(s, alive, S, inert_np) for s in sets)
         pair_cap = _int_ladder(max(need * capacity_multiplier, min_capacity, _MIN_CAPACITY),
                                _MIN_CAPACITY)
         idx = _filter_far(idx, shifted, _search(radius_j, skin, skin_fraction), n)
@@ -642,7 +677,7 @@ def allocate(
         origin=jnp.asarray(origin, dtype),
         capacity_overflow=over,
         out_of_box=jnp.asarray(False), n_rebuilds=jnp.asarray(0, jnp.int32),
-        n_pairs=count, jmd=jmd, radius=radius_j,
+        n_pairs=count, jmd=jmd, radius=radius_j, inert=inert_j,
         box_size=box, capacity=int(idx.shape[1]), **statics,
     )
 
@@ -666,7 +701,7 @@ def _radius_update(nbrs: NeighborList, radius, alive):
 
 
 def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] = None,
-           radius: Optional[jax.Array] = None) -> NeighborList:
+           radius: Optional[jax.Array] = None, inert: Optional[jax.Array] = None) -> NeighborList:
     """Update ``nbrs`` for new positions (N, d) m: jit-able, fixed shapes.
 
     Rebuilds the pairs only if some (alive) particle moved more than skin_k / 2 since the last
@@ -675,9 +710,11 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
     a rebuild sets R = min(growth * radius, cutoff). Sets the sticky flags on capacity overflow,
     a radius beyond the cutoff, or a particle outside the box / not finite; never resizes (that
     is :func:`reallocate`'s job, on the host). mask (N,) bool alive: dead particles are held at
-    their last reference position and their pairs are dropped at the rebuild.
+    their last reference position and their pairs are dropped at the rebuild. inert (N,) bool:
+    the flags a rebuild uses from now on (None: the list's own, ``nbrs.inert``).
     """
     n = nbrs.n_particles
+    inert = nbrs.inert if inert is None else jnp.asarray(inert, bool)
     if positions.shape != nbrs.reference_positions.shape:
         raise ValueError(
             f"positions: expected shape {nbrs.reference_positions.shape} (the list's), got {positions.shape}"
@@ -705,9 +742,11 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
         def do_rebuild(_):
             if nbrs.per_particle:
                 idx, count = _kdtree_rebuild_var(
-                    pos, alive, _search(target, nbrs.skin, nbrs.skin_fraction), nbrs.capacity)
+                    pos, alive, _search(target, nbrs.skin, nbrs.skin_fraction), inert,
+                    nbrs.capacity)
             else:
-                idx, count = _kdtree_rebuild(pos, alive, nbrs.cutoff + nbrs.skin, nbrs.capacity)
+                idx, count = _kdtree_rebuild(pos, alive, inert, nbrs.cutoff + nbrs.skin,
+                                             nbrs.capacity)
             return idx, pos, count, count > nbrs.capacity, target
 
         def keep(_):
@@ -716,7 +755,7 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
 
         idx, ref, count, over, rad = lax.cond(rebuild, do_rebuild, keep, None)
         return _dc.replace(
-            nbrs, idx=idx, reference_positions=ref, n_pairs=count, radius=rad,
+            nbrs, idx=idx, reference_positions=ref, n_pairs=count, radius=rad, inert=inert,
             capacity_overflow=nbrs.capacity_overflow | over | too_big,
             out_of_box=nbrs.out_of_box | ~finite,
             n_rebuilds=nbrs.n_rebuilds + rebuild.astype(jnp.int32),
@@ -728,7 +767,7 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
 
     def do_rebuild(_):
         jmd = nbrs.jmd.update(shifted)
-        idx = _filter_dead(jmd.idx, alive, n)
+        idx = _filter_dead(jmd.idx, alive, n, inert)
         if nbrs.per_particle:
             idx = _filter_far(idx, pos, _search(target, nbrs.skin, nbrs.skin_fraction), n)
             idx, count = _compact(idx, n, nbrs.capacity)
@@ -742,7 +781,7 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
 
     idx, ref, jmd, count, rad, over = lax.cond(rebuild, do_rebuild, keep, None)
     return _dc.replace(
-        nbrs, idx=idx, reference_positions=ref, jmd=jmd, n_pairs=count, radius=rad,
+        nbrs, idx=idx, reference_positions=ref, jmd=jmd, n_pairs=count, radius=rad, inert=inert,
         capacity_overflow=(nbrs.capacity_overflow | jnp.asarray(jmd.did_buffer_overflow, bool)
                            | over | too_big),
         out_of_box=nbrs.out_of_box | ~inside | ~finite,
@@ -751,7 +790,8 @@ def update(positions: jax.Array, nbrs: NeighborList, mask: Optional[jax.Array] =
 
 
 def reallocate(positions, nbrs: NeighborList, *, mask=None, cover: Sequence = (), radius=None,
-               capacity_multiplier: float = 1.25, box_margin: Optional[float] = None) -> NeighborList:
+               capacity_multiplier: float = 1.25, box_margin: Optional[float] = None,
+               inert=None) -> NeighborList:
     """A fresh list for ``positions`` with ``nbrs``'s cutoff, skin, geometry and backend (host).
 
     If ``nbrs`` overflowed its capacity, the new capacity is at least one ladder rung above
@@ -760,6 +800,7 @@ def reallocate(positions, nbrs: NeighborList, *, mask=None, cover: Sequence = ()
     A per-particle list takes ``radius`` (N,) m (default: R / growth of ``nbrs``); its cutoff
     grows to growth * max radius where a radius exceeds it.
     Raises ValueError if positions are not finite (a real blow-up, not an overflow).
+    inert: as in :func:`allocate` (None: ``nbrs.inert``).
     """
     min_cap = 0
     if bool(nbrs.capacity_overflow):
@@ -779,7 +820,8 @@ def reallocate(positions, nbrs: NeighborList, *, mask=None, cover: Sequence = ()
     return allocate(
         positions, cutoff, geometry=nbrs.geometry, skin=nbrs.skin,
         skin_fraction=nbrs.skin_fraction, capacity_multiplier=capacity_multiplier, mask=mask,
-        backend=nbrs.backend, box_margin=box_margin, min_capacity=min_cap, cover=cover, **extra,
+        backend=nbrs.backend, box_margin=box_margin, min_capacity=min_cap, cover=cover,
+        inert=np.asarray(nbrs.inert if inert is None else inert, bool), **extra,
     )
 
 

@@ -57,6 +57,7 @@ TRANSPORT_INTEGRATORS = ("euler", "midpoint")
 DRIFT_SCHEMES = ("explicit", "semi_implicit")
 CHEMISTRY_COUPLINGS = ("conservative", "local", "kernel_local")
 DENSITY_FORMS = ("particle", "count_weighted")
+PAIR_LISTS = ("all", "mobile")
 #: names of the time-step limiters, in the order their index is recorded (StepInfo.limiter)
 LIMITERS = ("cfl", "acceleration", "dielectric", "diffusion", "chemistry", "dt_max", "t_end", "fixed",
             "fallback")
@@ -285,6 +286,13 @@ class Solver:
     (RK2: two); drift_scheme: "explicit" or "semi_implicit" (v / (1 + dt sigma_k / eps0), the
     linearly implicit dielectric-relaxation correction, stable for any dt); ring_nodes: Gauss
     nodes per panel of the axisymmetric ring-averaged SPH kernel (jaxspark.sph_engine.ring_kernel);
+    pair_list: "all" (the neighbour list holds every pair within the kernel supports) or
+    "mobile" (pairs of two particles of immobile species are left out: their kernel terms feed
+    only sums at an immobile particle over immobile neighbours, which no operator of such a
+    scene reads; allowed only where that holds, see Scene: conservative coupling, no reactant
+    of an immobile species, no photoionisation, adapt_h, refinement, smoothing or
+    count-weighted density. The volumes and own densities the environment reports at
+    immobile particles then come from their self term and mobile neighbours only);
     chemistry_method / chemistry_substeps: passed to jaxspark.chemistry.integrate;
     chemistry_coupling: "local" (eq. 5 as written: each particle's count changes by
     (n_new - n_old) V of its own species, the other species' densities SPH-interpolated; charge
@@ -355,6 +363,7 @@ class Solver:
     density: Optional[str] = None
     product_companion: float = 0.0
     ring_nodes: int = 6
+    pair_list: str = "all"
 
     @property
     def density_form(self) -> str:
@@ -408,6 +417,8 @@ class Solver:
             raise _err("Solver.chemistry_substeps", self.chemistry_substeps, "an integer >= 1")
         if isinstance(self.ring_nodes, bool) or int(self.ring_nodes) != self.ring_nodes or int(self.ring_nodes) < 1:
             raise _err("Solver.ring_nodes", self.ring_nodes, "an integer >= 1")
+        if self.pair_list not in PAIR_LISTS:
+            raise _err("Solver.pair_list", self.pair_list, f"one of {PAIR_LISTS}")
         if int(self.h_iterations) < 0:
             raise _err("Solver.h_iterations", self.h_iterations, "an integer >= 0")
         if self.dt_fixed is not None:
@@ -623,6 +634,7 @@ class Scene:
                            "with str attributes name and unit")
         object.__setattr__(self, "observers", obs)
         self._check_boundary(dom)
+        self._check_pair_list()
         if self.photoionisation is not None:
             from .photo import Photoionisation
 
@@ -637,6 +649,39 @@ class Scene:
         except TypeError as exc:
             raise _err("Scene.observers", self.observers,
                        f"hashable callables (e.g. frozen dataclasses): {exc}") from None
+
+    def _check_pair_list(self) -> None:
+        """Solver.pair_list "mobile" only where no operator sums immobile particles over
+        immobile neighbours (see Solver)."""
+        sv = self.solver
+        if sv.pair_list != "mobile":
+            return
+        still = {i for i, s in enumerate(self.species) if s.transport.motion == "immobile"}
+
+        def refuse(why):
+            raise _err("Solver.pair_list", "mobile", f"'all' here: {why} (pairs of immobile "
+                       "particles are needed)")
+
+        if sv.adapt_h:
+            refuse("adapt_h sets h from the own-species density")
+        if sv.refinement is not None:
+            refuse("refinement")
+        if sv.smoothing:
+            refuse("smoothing interpolates over all neighbours")
+        if sv.density_form != "particle":
+            refuse(f"density {sv.density_form!r}")
+        if self.photoionisation is not None:
+            refuse("photoionisation places ions by their volumes")
+        if self.chemistry is not None:
+            if sv.chemistry_coupling != "conservative":
+                refuse(f"chemistry_coupling {sv.chemistry_coupling!r}")
+            from .transport import scene_mechanism
+
+            mech = scene_mechanism(self)
+            for name, ix in zip(mech.reaction_names, mech.reactant_indices):
+                hit = [self.species[i].name for i in ix if i in still]
+                if hit:
+                    refuse(f"reaction {name!r} has the immobile reactant(s) {hit}")
 
     def _check_boundary(self, dom) -> None:
         """A ``boundary`` must be a jaxspark.field.Boundary of the scene's geometry whose box is

@@ -15,7 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._dispatch import synchronous_cpu_dispatch
 from .geometry import check_geometry, spatial_dim
+
+synchronous_cpu_dispatch()  # before the first State makes arrays (jaxspark._dispatch)
 
 if TYPE_CHECKING:  # shape annotations only (jaxtyping); nothing is checked at run time
     from jaxtyping import Array, ArrayLike, Bool, Float, Int, Key, UInt32

@@ -197,6 +197,15 @@ def _neighbor_radius(scene: Scene, h):
     return get_kernel(scene.solver.sph_kernel).support * h
 
 
+def inert_particles(scene: Scene, species):
+    """(N,) bool: the particles whose pairs with each other the list leaves out
+    (Solver.pair_list "mobile": those of immobile species), or None ("all")."""
+    if scene.solver.pair_list != "mobile":
+        return None
+    still = np.asarray([sp.transport.motion == "immobile" for sp in scene.species])
+    return jnp.asarray(still)[jnp.clip(jnp.asarray(species), 0, len(still) - 1)]
+
+
 def _allocate_neighbors(scene: Scene, state: State, capacity_multiplier: float = 1.0):
     """A per-particle list (R_k = growth x support x h_k, skin neighbor_skin x R_k) whose cutoff
     support x max(h) x growth bounds every later R_k (and, through _adapt_h, h)."""
@@ -210,6 +219,7 @@ def _allocate_neighbors(scene: Scene, state: State, capacity_multiplier: float =
         capacity_multiplier=scene.solver.neighbor_capacity * capacity_multiplier,
         skin_fraction=scene.solver.neighbor_skin, mask=state.alive,
         backend=neighbor_backend(scene), box_margin=span + cutoff,
+        inert=inert_particles(scene, state.species),
     )
 
 
@@ -224,13 +234,14 @@ def reallocate_neighbors(scene: Scene, start: State, failed_nbrs, end: State):
     return neighbors.reallocate(start.positions, failed_nbrs, mask=start.alive,
                                 cover=(end.positions,), radius=radius,
                                 capacity_multiplier=scene.solver.neighbor_capacity,
-                                box_margin=span + failed_nbrs.cutoff)
+                                box_margin=span + failed_nbrs.cutoff,
+                                inert=inert_particles(scene, start.species))
 
 
-def _update_neighbors(nbrs, positions, alive, radius=None):
+def _update_neighbors(nbrs, positions, alive, radius=None, inert=None):
     from . import neighbors
 
-    return neighbors.update(positions, nbrs, mask=alive, radius=radius)
+    return neighbors.update(positions, nbrs, mask=alive, radius=radius, inert=inert)
 
 
 def _overflowed(nbrs):
@@ -926,7 +937,7 @@ def _stage(scene, state, env, params, tau, nbrs):
         tab = _tables(scene, state, params)
         dx, *_ = _move(scene, state, env, params, 0.5 * tau, tab, 0.5 * tau)
         half = state._replace(positions=_reflect_axis(scene, state.positions + dx))
-        nbrs = _maybe_update(scene, nbrs, half.positions, half.alive, half.h)
+        nbrs = _maybe_update(scene, nbrs, half.positions, half.alive, half.h, half.species)
         env = environment(scene, half, params, nbrs)
         # diffusion and pressure at the stage start, on the half-step list: a new geometry
         pairs = pair_geometry(scene, state, nbrs) if scene.needs_density else None
@@ -942,12 +953,14 @@ def _reflect_axis(scene, pos):
     return pos
 
 
-def _maybe_update(scene, nbrs, positions, alive, h=None):
-    """The list updated for positions (and, given h, rebuilt where h grew past its radii)."""
+def _maybe_update(scene, nbrs, positions, alive, h=None, species=None):
+    """The list updated for positions (and, given h, rebuilt where h grew past its radii;
+    given species, with the inert flags of Solver.pair_list)."""
     if nbrs is None:
         return None
     radius = None if h is None else _neighbor_radius(scene, h)
-    return _update_neighbors(nbrs, positions, alive, radius)
+    inert = None if species is None else inert_particles(scene, species)
+    return _update_neighbors(nbrs, positions, alive, radius, inert)
 
 
 def _adapt_h(scene, state, nbrs):
@@ -1029,7 +1042,7 @@ def make_step_fn(scene: Scene):
     def step(state: State, params, nbrs=None, t_stop=jnp.inf):
         dtype = state.positions.dtype
         t_stop = jnp.asarray(t_stop, dtype)
-        nbrs = _maybe_update(scene, nbrs, state.positions, state.alive, state.h)
+        nbrs = _maybe_update(scene, nbrs, state.positions, state.alive, state.h, state.species)
         state = _adapt_h(scene, state, nbrs)
         env0 = environment(scene, state, params, nbrs)
         limits = dt_limits(scene, state, env0, params, t_stop)
@@ -1043,14 +1056,14 @@ def make_step_fn(scene: Scene):
             field_overflow = env0.field_overflow | fo
         else:
             s1, l1, nbrs, fo1 = _stage(scene, state, env0, params, 0.5 * dt, nbrs)
-            nbrs = _maybe_update(scene, nbrs, s1.positions, s1.alive, s1.h)
+            nbrs = _maybe_update(scene, nbrs, s1.positions, s1.alive, s1.h, s1.species)
             env1 = environment(scene, s1, params, nbrs)
             s2, l2 = chemistry_stage(scene, s1, env1, params, dt)
             spawn_flags = {k: l2.pop(k) for k in ("spawn_overflow", "spawn_need") if k in l2}
             if scene.photoionisation is not None:
                 s2, l2 = _photoionisation_stage(scene, s2, env1, params, dt, l2)
             if spawn_flags:  # spawned particles: a new list and pair geometry
-                nbrs = _maybe_update(scene, nbrs, s2.positions, s2.alive, s2.h)
+                nbrs = _maybe_update(scene, nbrs, s2.positions, s2.alive, s2.h, s2.species)
                 env2 = environment(scene, s2, params, nbrs)
             else:
                 # chemistry changes counts only: s2 has s1's positions, h, alive and list

@@ -27,7 +27,7 @@ OUTPUT = os.path.join(ROOT, "docs", "architecture.md")
 #: layer with a matching pattern (fnmatch on the dotted name).
 LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
     ("core", "units, geometry, kernels, the particle state, input checks",
-     ("jaxspark._version", "jaxspark._checks", "jaxspark.units", "jaxspark.geometry", "jaxspark.kernels",
+     ("jaxspark._version", "jaxspark._checks", "jaxspark._dispatch", "jaxspark.units", "jaxspark.geometry", "jaxspark.kernels",
       "jaxspark.validate", "jaxspark.observables", "jaxspark.state", "jaxspark.capacity")),
     ("numerics", "SPH sums, neighbour lists, radial profiles, the electric field (free space, "
      "and the bounded mesh field of a scene)",

@@ -23,6 +23,11 @@ accurate) drawn as a line and listed in the JSON:
    error bars (std / |reference|).
 5. ``precision``: float32 against float64 for the field (direct, tree), chemistry (every
    path; the diffrax paths in float32 fail at tight tolerance) and transport.
+6. ``streamer``: the case-1 runs of the positive-streamer benchmark recorded in
+   docs/benchmarks/streamer_case1.json (scripts/streamer_case1.py; no run is made here):
+   max|E| and the streamer length L at 16 ns against the run's wall time, one point per
+   resolution (head spacing, mesh, mesh h cap) and time step; error relative to the finest run
+   of the same time step (the reference: the finest run, not a converged solution).
 Also ``cost``: jaxpr equation count and XLA cost-analysis flops of the jitted step per physics
 option (docs/figures/step_cost_per_physics.png), and ``stability``: the stability map
 (docs/figures/stability_map.png) from the probe functions below, which tests/test_stability.py
@@ -53,8 +58,8 @@ import _bench as B  # noqa: E402
 
 ROOT = B.ROOT
 
-SECTIONS = ("field", "transport", "chemistry", "leader", "precision", "cost", "stability")
-CHARTS = ("field", "transport", "chemistry", "leader", "precision")
+SECTIONS = ("field", "transport", "chemistry", "leader", "precision", "streamer", "cost", "stability")
+CHARTS = ("field", "transport", "chemistry", "leader", "precision", "streamer")
 ERROR_FLOOR = 1e-16  # errors of the reference itself (0) are drawn at this floor
 
 
@@ -359,6 +364,46 @@ def section_leader(quick: bool, repeat: int) -> dict:
             "cut": (f"n in {list(ns)}, dt_max in {list(dts)}, {seeds} seeds: larger n (1000, 5000) "
                     "and more seeds are in scripts/leader_tip_convergence.py; the reference is the "
                     "finest setting run here, not a converged solution")}
+
+
+# =============================================================================================
+# 6. streamer (from the recorded benchmark runs)
+# =============================================================================================
+def _streamer_label(name, run) -> str:
+    r = run["resolution"]
+    cap = r.get("mesh_h_max_m")
+    return (f"{r['spacing_m'] * 1e3:g} mm, mesh {r['mesh'][0]}"
+            + (f", cap {cap * 1e6:.0f} um" if cap else "") + f", dt {r['dt_max_s'] * 1e12:g} ps")
+
+
+def section_streamer(quick: bool, path: str | None = None) -> dict:
+    """Charts of max|E| and L at the last common 1-ns output against wall time (see the
+    module docstring); runs that did not reach it are left out (listed)."""
+    runs = B.load_json(path or B.bench_path("streamer_case1.json")).get("runs", {})
+    runs = {k: v for k, v in runs.items() if v.get("case", 1) == 1 and v.get("wall_s")}
+    if not runs:
+        return {"note": "no finished case-1 runs in docs/benchmarks/streamer_case1.json"}
+    t_at = 16
+    done = {k: v for k, v in runs.items() if any(p["t_ns"] == t_at for p in v["per_ns"])}
+    ref_name = min(done, key=lambda k: (done[k]["resolution"]["spacing_m"],
+                                        done[k]["resolution"]["dt_max_s"]))
+    at = lambda v: next(p for p in v["per_ns"] if p["t_ns"] == t_at)  # noqa: E731
+    ref = at(done[ref_name])
+    charts = {}
+    for q, key in (("max_field", "max_field_MV_m"), ("length", "length_mm")):
+        pts = []
+        for name, v in done.items():
+            val = at(v)[key]
+            pts.append(_point(_streamer_label(name, v), v["wall_s"], abs(val / ref[key] - 1.0),
+                              run=name, value=val, spacing_m=v["resolution"]["spacing_m"],
+                              particles=v["particles_live_start_end"][0],
+                              is_reference=name == ref_name))
+        charts[q] = finish_chart(pts, f"streamer case 1: {q} at {t_at} ns",
+                                 f"relative difference from the finest run ({ref_name})")
+    return {"quantities": charts, "reference": ref_name, "t_ns": t_at,
+            "left_out": sorted(set(runs) - set(done)),
+            "cut": ("the recorded runs (scripts/streamer_case1.py); the reference is the finest "
+                    "run, not a converged solution: its own error is unknown")}
 
 
 # =============================================================================================
@@ -733,6 +778,20 @@ def figures(out: dict, figdir: str) -> list:
             _front_and_axes(ax, c, "wall time per run (s)", "relative to the reference mean")
             ax.set_ylim(bottom=1e-5)
         written.append(_save(fig, figdir, "speed_accuracy_leader.png"))
+    if "quantities" in ch.get("streamer", {}):
+        qs = ch["streamer"]["quantities"]
+        fig = Figure(figsize=(11, 4.2), layout="constrained")
+        for ax, (k, c) in zip(np.atleast_1d(fig.subplots(1, len(qs))), qs.items()):
+            ps = [p for p in c["points"] if not p["is_reference"]]
+            ax.plot([p["wall_s"] for p in ps], [max(p["error"], ERROR_FLOOR) for p in ps], "o")
+            for p in ps:
+                ax.annotate(p["label"], (p["wall_s"], max(p["error"], ERROR_FLOOR)), fontsize=6,
+                            xytext=(3, 2), textcoords="offset points")
+            ref = [p for p in c["points"] if p["is_reference"]][0]
+            ax.axvline(ref["wall_s"], color="grey", lw=0.8, ls=":", label=f"reference: {ref['label']}")
+            _front_and_axes(ax, c, "wall time of the run to 16 ns (s, shared 2-core machine)",
+                            "relative to the finest run")
+        written.append(_save(fig, figdir, "speed_accuracy_streamer.png"))
     if "cost" in out:
         rows = out["cost"]["rows"]
         fig = Figure(figsize=(8, 3.6), layout="constrained")
@@ -842,6 +901,8 @@ def main(argv=None) -> int:
             out["charts"][s], out["float32_points"][s] = fn(args.quick, args.repeat)
         elif s == "leader":
             out["charts"]["leader"] = section_leader(args.quick, args.repeat)
+        elif s == "streamer":
+            out["charts"]["streamer"] = section_streamer(args.quick)
         elif s == "cost":
             out["cost"] = section_cost(args.quick)
         elif s == "stability":

@@ -133,7 +133,10 @@ def read_run(path: str) -> dict:
         "resolution": {"spacing_m": init["spacing"], "fine_radius_m": init["fine_radius"],
                        "levels": init["levels"], "h_factor": init["h_factor"],
                        "mesh": solver["mesh"], "dt_max_s": solver["dt_max"],
-                       "drift_scheme": solver["drift_scheme"]},
+                       "drift_scheme": solver["drift_scheme"],
+                       "mesh_h_max_m": solver.get("mesh_h_max"),
+                       "ring_nodes": solver.get("ring_nodes", 6),
+                       "pair_list": solver.get("pair_list", "all")},
         "particles_live_start_end": [int(na[0]), int(na[-1])],
         "reached_ns": round(float(t[-1]) * 1e9, 4), "t_end_ns": round(res["t_end"] * 1e9, 4),
         "steps": int(s[-1]), "mean_dt_s": float(t[-1] / s[-1]), "min_dt_s": float(dt.min()),
@@ -152,8 +155,11 @@ def read_run(path: str) -> dict:
 def label_of(run: dict) -> str:
     r = run["resolution"]
     case = run["overrides"].get("case", 1)
-    return (f"case {case}: " if case != 1 else "") + (f"spacing {r['spacing_m'] * 1e3:g} mm, mesh {r['mesh'][0]}, dt_max "
-            f"{r['dt_max_s'] * 1e12:g} ps, {r['drift_scheme']}")
+    cap = r.get("mesh_h_max_m")
+    return (f"case {case}: " if case != 1 else "") + (
+        f"spacing {r['spacing_m'] * 1e3:g} mm, mesh {r['mesh'][0]}"
+        + (f" (h cap {cap * 1e6:.0f} um)" if cap else "")
+        + f", dt_max {r['dt_max_s'] * 1e12:g} ps, {r['drift_scheme']}, ring {r.get('ring_nodes', 6)}")
 
 
 def figure(runs: dict, path: str) -> None:
@@ -189,6 +195,8 @@ def main(argv=None) -> dict:
                     "case-3 run is tabulated the same way)")
     ap.add_argument("--out", default=None, help="JSON (default docs/benchmarks/streamer_case1.json)")
     ap.add_argument("--figure", default=None, help="PNG (default docs/figures/streamer_case1.png)")
+    ap.add_argument("--keep", action="store_true", help="keep the runs of an existing --out file "
+                    "that are not given (their .h5 files may be gone)")
     args = ap.parse_args(argv)
     import _bench as B
 
@@ -199,6 +207,9 @@ def main(argv=None) -> dict:
         except (KeyError, OSError, IndexError) as e:  # no observer rows yet (a run just started)
             print(f"{p}: skipped ({e})")
     out = args.out or B.bench_path("streamer_case1.json")
+    if args.keep:
+        old = B.load_json(out).get("runs", {})
+        runs = {**{k: v for k, v in old.items() if k not in runs}, **runs}
     B.write_json(out, {
         "description": ("streamer-benchmark case 1 (Bagheri et al. 2018) diagnostics at every "
                         "0.1 ns and per 1 ns for several resolutions and time steps "

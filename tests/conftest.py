@@ -17,6 +17,9 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# before any computation creates the CPU client: the host neighbour searches inside compiled
+# chunks need synchronous dispatch (jaxspark._dispatch)
+jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 _CPU_LOG = os.environ.get("JAXSPARK_TEST_CPU_LOG")
 

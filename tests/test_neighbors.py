@@ -176,6 +176,46 @@ def test_jax_md_3d_box_check_dead_particles_and_brute_force():
     assert _brute_pairs(far, CUBIC.support * h, alive) <= _pair_set(fixed)  # = brute-force sums
 
 
+@pytest.mark.parametrize("backend, per_particle", [("kdtree", False), ("kdtree", True),
+                                                    ("jax_md", True)])
+def test_inert_pairs_are_left_out_and_follow_update(backend, per_particle):
+    """A pair of two inert particles is never listed, every other pair is (brute force), after
+    allocation, after a rebuild by update, and with new flags given to update."""
+    x = _cloud(200, 2, seed=3)
+    alive = np.ones(200, bool)
+    alive[::9] = False
+    inert = np.zeros(200, bool)
+    inert[::2] = True  # a quarter of the pairs: more than one 2^(1/4) capacity rung
+    cutoff = 0.6
+    kw = dict(radius=np.full(200, cutoff)) if per_particle else dict(cutoff=cutoff)
+    nbrs = neighbors.allocate(x, geometry="2d", backend=backend, mask=alive, inert=inert, **kw)
+
+    def want(p, flags):
+        return {(k, j) for k, j in _brute_pairs(p, cutoff, alive) if not (flags[k] and flags[j])}
+
+    def close(p, got):  # the float32 pad of the jax-md box may add pairs at the cutoff
+        r = cdist(p, p)
+        return {(k, j) for k, j in got if r[k, j] < cutoff * (1 - 1e-5)}
+
+    assert not bool(neighbors.overflowed(nbrs))
+    got = _pair_set(nbrs)
+    assert want(x, inert) <= got and not any(inert[k] and inert[j] for k, j in got)
+    assert close(x, got) == close(x, want(x, inert))
+    full = neighbors.allocate(x, geometry="2d", backend=backend, mask=alive, **kw)
+    assert nbrs.capacity < full.capacity  # the list is smaller, not only padded
+    y = x + 0.05 * _cloud(200, 2, seed=4)
+    up = jax.jit(neighbors.update)(jnp.asarray(y), nbrs, jnp.asarray(alive))
+    assert not bool(neighbors.overflowed(up))
+    got = _pair_set(up)
+    assert want(y, inert) <= got and close(y, got) == close(y, want(y, inert))
+    flags = np.roll(inert, 1)
+    up2 = jax.jit(neighbors.update)(jnp.asarray(y), nbrs, jnp.asarray(alive), None,
+                                     jnp.asarray(flags))
+    got = _pair_set(up2)
+    assert want(y, flags) <= got and not any(flags[k] and flags[j] for k, j in got)
+    np.testing.assert_array_equal(np.asarray(up2.inert), flags)
+
+
 def test_grad_through_kdtree_update_and_density():
     """Indices carry no gradient; d(sum N)/dx through update + density matches finite differences."""
     x = _cloud(60, 2, seed=8)
@@ -222,3 +262,18 @@ def test_bad_input():
     nbrs = neighbors.allocate(x, 1.0, backend="kdtree")
     with pytest.raises(ValueError, match="positions"):
         neighbors.update(jnp.zeros((21, 3)), nbrs)
+
+
+def test_importing_jaxspark_asks_for_synchronous_cpu_dispatch():
+    """The host searches inside compiled chunks need synchronous CPU dispatch (a chunk of the
+    streamer benchmark at 17 685 particles hung with JAX's asynchronous default): the first
+    State made through jaxspark sets it, in a fresh interpreter, before the CPU client exists."""
+    import subprocess
+    import sys
+
+    code = ("import jax, jaxspark; sc = jaxspark.scenes.get('gaussian-drift'); sc.initial_state(); "
+            "print(jax.config.read('jax_cpu_enable_async_dispatch'))")
+    out = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-c", code],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "False"

@@ -1,6 +1,7 @@
 """The streamer-benchmark scene (Bagheri et al. 2018): build, initial state, initial field
 against an independent reference, a short run's charge ledger with the electrode currents."""
 
+import dataclasses
 import math
 
 import jax
@@ -79,6 +80,55 @@ def test_bad_input():
         jaxspark.scenes.get("streamer-benchmark", spacing=1e-4, mesh=32)
     with pytest.raises(ConfigError, match="spacing"):
         jaxspark.scenes.get("streamer-benchmark", spacing=-1.0)
+
+
+def test_mobile_pair_list_leaves_out_ion_pairs_and_changes_no_result():
+    """pair_list "mobile" (cases 1, 2) drops exactly the pairs of two ions from the list; the
+    electrons and the ions they ionise evolve as with every pair (3 steps with an electron
+    cloud of 1e-3 x the ion density at the seed, in its enhanced field), since no operator of
+    this scene sums ions over ions."""
+    import jax.numpy as jnp
+
+    from jaxspark.step import make_step
+
+    runs = {}
+    for pl in ("all", "mobile"):
+        sc = jaxspark.scenes.get("streamer-benchmark", pair_list=pl, **SMALL)
+        assert sc.solver.pair_list == pl
+        st = sc.initial_state()
+        sp = np.asarray(st.species)
+        c = np.array(st.counts)
+        n = len(sp) // 3  # e, M+, M- on the same lattice, in this order
+        c[:n] = np.maximum(c[:n], 1e-3 * c[n:2 * n])
+        st = st._replace(counts=jnp.asarray(c))
+        stepper = make_step(sc)
+        p = sc.default_params()
+        nbrs = stepper.neighbors(st)
+        idx = np.asarray(nbrs.idx)
+        runs[pl] = dict(idx=idx[:, idx[0] < len(sp)], made=np.zeros(3))
+        for _ in range(3):
+            st, nbrs, info = stepper.step(st, p, nbrs)
+            assert not bool(info.overflow)
+            runs[pl]["made"] += np.asarray(info.chemistry_counts)
+        runs[pl]["state"] = st
+    k, j = runs["all"]["idx"]
+    ion_pairs = (sp[k] > 0) & (sp[j] > 0)
+    assert 0.3 < ion_pairs.mean() < 0.6  # ~4/9 of the pairs join two of the two ion species
+    km, jm = runs["mobile"]["idx"]
+    assert set(zip(km.tolist(), jm.tolist())) == set(zip(k[~ion_pairs].tolist(), j[~ion_pairs].tolist()))
+    a, b = runs["all"]["state"], runs["mobile"]["state"]
+    made = runs["all"]["made"]  # positive and negative ions were made (ionisation, attachment)
+    assert made[1] > 100.0 and made[2] > 100.0
+    np.testing.assert_allclose(np.asarray(b.counts), np.asarray(a.counts), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(np.asarray(b.positions), np.asarray(a.positions), rtol=0, atol=1e-15)
+    with pytest.raises(ConfigError, match="pair_list"):
+        jaxspark.scenes.get("streamer-benchmark", case=3, pair_list="mobile", **SMALL)
+    with pytest.raises(ConfigError, match="pair_list"):
+        jaxspark.scenes.get("streamer-benchmark", pair_list="ions", **SMALL)
+    assert jaxspark.scenes.get("streamer-benchmark", case=3, **SMALL).solver.pair_list == "all"
+    sc = jaxspark.scenes.get("streamer-benchmark", **SMALL)
+    with pytest.raises(ValueError, match="pair_list.*adapt_h"):
+        dataclasses.replace(sc, solver=dataclasses.replace(sc.solver, adapt_h=True))
 
 
 def test_initial_field_maximum_against_the_seed_field_plus_background():
@@ -250,7 +300,7 @@ def test_semi_implicit_drift_lifts_the_dielectric_limit():
     from jaxspark.step import LIMITER_INDEX, dt_limits, make_step
 
     si = jaxspark.scenes.get("streamer-benchmark", **SMALL)
-    assert si.solver.drift_scheme == "semi_implicit" and si.solver.ring_nodes == 6
+    assert si.solver.drift_scheme == "semi_implicit" and si.solver.ring_nodes == 3
     ex = jaxspark.scenes.get("streamer-benchmark", drift_scheme="explicit", **SMALL)
     with pytest.raises(ConfigError, match="drift_scheme"):
         jaxspark.scenes.get("streamer-benchmark", drift_scheme="implicit", **SMALL)

@@ -38,6 +38,9 @@ import numpy as np
 
 from ..kernels import get_kernel
 from .pair import PairModel, coulomb_constant, pair_field, point_field_factor
+from .._dispatch import synchronous_cpu_dispatch
+
+synchronous_cpu_dispatch()  # its host pair search runs inside compiled steps
 
 __all__ = ["kernel_field", "near_capacity", "default_capacity", "build_candidates", "cap_lengths"]
 

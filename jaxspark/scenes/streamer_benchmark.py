@@ -34,6 +34,15 @@ between mesh nodes), ``streamer_length`` L = 1.25 cm - z(max|E|) [m], ``max_elec
 electrode z_min, z_max; the absorbed charge per second, not the induced current) and
 ``electrode_charge`` (C).
 
+Numerics of the pair sums and the mesh: ``ring_nodes`` (default 3) Gauss nodes per panel of
+the ring-averaged SPH kernel; ``pair_list`` "mobile" (cases 1 and 2): the neighbour list leaves
+out the pairs of two ions (about 4/9 of all pairs), which only ion-on-ion sums would read and
+which no operator of these cases uses (Solver.pair_list; case 3's photoionisation places ions
+by their volumes, so it keeps "all"); ``mesh_h_max``: the largest smoothing length of the mesh
+deposit (0: twice the mesh spacing). With a mesh finer than the particles, set it to the
+finest particles' h (h_factor x spacing): a smaller cap deposits each particle narrower than
+the particle spacing and the mesh field sees the particles one by one.
+
 Case 3 adds photoionisation (jaxspark.photo: the three-term Helmholtz fit of
 jaxspark.field.photoionisation, p_O2 = 150 Torr at 750 Torr, quenching 40 mbar, xi nu_u / nu_i
 = 0.075; electron-ion pairs after each chemistry stage). Adaptive particles (jaxspark.refine)
@@ -206,9 +215,10 @@ def _fail(msg):
 @register("streamer-benchmark")
 def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: float = 2e-4,
                        fine_radius: float = 1.2e-3, levels: int = 3, h_factor: float = 1.3,
-                       mesh: int = 64, t_end: float = 0.0, dt_max: float = 2e-11,
-                       drift_scheme: str = "semi_implicit", ring_nodes: int = 6,
-                       neighbor_capacity: float = 1.2, refinement: str = "none",
+                       mesh: int = 64, mesh_h_max: float = 0.0, t_end: float = 0.0, dt_max: float = 2e-11,
+                       drift_scheme: str = "semi_implicit", ring_nodes: int = 3,
+                       neighbor_capacity: float = 1.2, pair_list: str = "",
+                       refinement: str = "none",
                        seed: int = 0) -> Scene:
     """Positive streamer in air between two planes (Bagheri et al. 2018 benchmark, case 1|2|3):
     axisym, bounded mesh field; observables max_field, max_field_z, streamer_length."""
@@ -244,6 +254,14 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
         _fail(f"ring_nodes: got {ring_nodes!r}; expected an integer >= 1")
     if not float(neighbor_capacity) >= 1.0:
         _fail(f"neighbor_capacity: got {neighbor_capacity!r}; expected a multiplier >= 1")
+    if pair_list not in ("", "all", "mobile"):
+        _fail(f"pair_list: got {pair_list!r}; expected 'mobile' (pairs of two ions left out of "
+              "the neighbour list), 'all', or '' (the case's default: 'mobile' for cases 1 and 2, "
+              "'all' for case 3, whose photoionisation places ions by their volumes)")
+    pairs = pair_list or ("all" if case == 3 else "mobile")
+    if case == 3 and pairs == "mobile":
+        _fail("pair_list: 'mobile' is not available for case 3 (photoionisation places its ions "
+              "by their SPH volumes, sums over ion pairs); use 'all'")
     if refinement != "none":
         _fail(f"refinement: got {refinement!r}; only 'none' for now (adaptive particles: "
               "jaxspark.refine, not yet coupled)")
@@ -252,6 +270,10 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
     if h_factor * s < d * (1 - 1e-12):
         _fail(f"mesh: {m} cells give a spacing of {d:g} m, coarser than the smallest h = "
               f"{h_factor * s:g} m; use mesh >= {math.ceil(LENGTH / (h_factor * s))}")
+    hm = float(mesh_h_max)
+    if not (math.isfinite(hm) and (hm == 0.0 or hm >= d * (1 - 1e-12))):
+        _fail(f"mesh_h_max: got {mesh_h_max!r} m; expected 0 (twice the mesh spacing, {2 * d:g} m) "
+              f"or a length >= the mesh spacing {d:g} m (the largest h the mesh deposit uses)")
     T = float(t_end) if t_end else T_END[case]
     bnd = Boundary("axisym", ((0.0, LENGTH), (0.0, LENGTH)),
                    {"r_max": "neumann", "z_min": 0.0, "z_max": V})
@@ -263,11 +285,13 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
     neg_ion = ParticleSpecies("M-", -1, 32.0 * units.AMU, Transport(motion="immobile"))
     init = StreamerSeed(background=BACKGROUND[case], spacing=s, fine_radius=fr,
                         levels=int(levels), h_factor=float(h_factor))
-    solver = Solver(field_method="auto", mesh=(m, m), field_kernel="cubic", sph_kernel="cubic",
+    solver = Solver(field_method="auto", mesh=(m, m), mesh_h_max=hm or None,
+                    field_kernel="cubic", sph_kernel="cubic",
                     chemistry_method="exponential", chemistry_substeps=1,
                     chemistry_coupling="conservative", limit_chemistry=False,
                     dt_max=float(dt_max), drift_scheme=str(drift_scheme),
                     ring_nodes=int(ring_nodes), neighbor_capacity=float(neighbor_capacity),
+                    pair_list=pairs,
                     safety=Safety(cfl=0.25, dielectric=0.5, diffusion=0.2, chemistry=0.3))
     observers = (MaxField("value", "max_field", "V/m"), MaxField("z", "max_field_z", "m"),
                  MaxField("length", "streamer_length", "m"), MaxElectronDensity())
