@@ -1,15 +1,21 @@
-"""CPU dispatch setting the host callbacks need: synchronous dispatch on the CPU backend.
+"""CPU dispatch setting for the host callbacks: synchronous dispatch on the CPU backend.
 
 The neighbour lists and the near-field pairs are built on the host inside the compiled step
-(``jax.pure_callback`` around scipy's cKDTree: jaxspark.neighbors, jaxspark.field.near). With
-the CPU client's asynchronous dispatch (JAX's default) a compiled chunk of steps that calls them
-inside ``lax.scan`` can stop for good, every thread waiting (measured: the streamer benchmark at
-17 685 particles, never past its first chunk; the same chunk runs with synchronous dispatch;
-JAX issues 25861 and 24255 describe this class of hang). The flag is read when the CPU client
-is created, so :func:`synchronous_cpu_dispatch` sets it at import of the modules that add the
-callbacks, and warns once if a CPU client already exists with asynchronous dispatch (then set
-``jax.config.update("jax_cpu_enable_async_dispatch", False)`` before the first JAX computation,
-or ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false`` in the environment).
+(``jax.pure_callback`` around scipy's cKDTree: jaxspark.neighbors, jaxspark.field.near). A
+compiled chunk of steps that calls them inside ``lax.scan`` can stop for good, every thread
+waiting in XLA (the main thread in ``Execute``, waiting on an async value nobody completes).
+Measured on the streamer benchmark (2 CPU cores, jax 0.10.2): with 20-step chunks (four
+observation blocks) at 17 685 particles, asynchronous dispatch (JAX's default) hung in the
+first chunk (2 of 2 runs) and synchronous dispatch in the second (1 of 1); with
+``--xla_cpu_multi_thread_eigen=false`` as well, in the first (2 of 2, also at 35 925
+particles); 5-step chunks (one block) with synchronous dispatch ran on. Up to ~9 400 particles
+20-step chunks never hung (800-step runs). The cause is not found; JAX issues 25861 (async
+dispatch with callbacks in loops) and 24255 (callbacks whose inputs pass through
+``device_put``, as pure_callback's do) describe this class of hang. :func:`synchronous_cpu_dispatch`
+asks for synchronous dispatch (read when the CPU client is created) at import of the modules
+that make arrays or add the callbacks, and warns once if a CPU client already exists with
+asynchronous dispatch (then set ``jax.config.update("jax_cpu_enable_async_dispatch", False)``
+before the first JAX computation, or ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``).
 """
 
 from __future__ import annotations

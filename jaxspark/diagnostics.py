@@ -311,6 +311,17 @@ def _summary(traj, frame: int, centre_radius: float) -> dict:
         except (KeyError, ValueError) as exc:
             out["steady_state"] = {"evaluated": False, "error": str(exc)}
         return out
+    if resolved.get("boundary") and d["field"] is None:
+        # a bounded scene's field is the particle-mesh solve with its electrodes: the free-space
+        # field of this summary would be wrong there (and an O(N^2) ring sum at N ~ 1e4-1e5)
+        out = {"summary_frame": int(traj.step[frame]),
+               "centre": {"definition": "not evaluated for a bounded scene (Scene.boundary): its "
+                                        "field is the mesh field; see the run's observables"}}
+        try:
+            out["steady_state"] = _steady_state_block(traj, resolved)
+        except (KeyError, ValueError) as exc:
+            out["steady_state"] = {"evaluated": False, "error": str(exc)}
+        return out
     center = ((0.0, d["tip"]["z"]) if (d["tip"] is not None and geometry == "axisym")
               else tuple(np.zeros(d["positions"].shape[1])))
     p_k, dens, q_max, q_min = _frame_quantities(d, tuple(float(c) for c in center), float(centre_radius))

@@ -116,6 +116,13 @@ def read_run(path: str) -> dict:
     limits = {LIMITERS[i]: int(c) for i, c in enumerate(lc.sum(0)) if c}
     stem = os.path.splitext(path)[0]
     wall = _wall_from_log(stem + ".log")
+    wall_source = "log"
+    if wall is None and os.path.exists(stem + ".frames") and s[-1] >= 1 and res["t_end"] <= t[-1] * (1 + 1e-9):
+        # finished, but the CLI's closing line is missing (the process was stopped while it
+        # wrote the run's frame summary): first frame (after set-up and the initial state) to
+        # the last frame, so the compilation is included but not the set-up before frame 0
+        mt = np.loadtxt(stem + ".frames", ndmin=1)
+        wall, wall_source = float(mt.max() - mt.min()), "frames (first to last frame)"
     table = []
     for tn in range(1, int(np.floor(t[-1] * 1e9 + 1e-6)) + 1):
         i = int(np.argmin(np.abs(grid - tn * 1e-9)))
@@ -134,15 +141,19 @@ def read_run(path: str) -> dict:
                        "levels": init["levels"], "h_factor": init["h_factor"],
                        "mesh": solver["mesh"], "dt_max_s": solver["dt_max"],
                        "drift_scheme": solver["drift_scheme"],
-                       "mesh_h_max_m": solver.get("mesh_h_max"),
+                       # None is written to TOML as an empty array: 0 = the default cap
+                       "mesh_h_max_m": (solver.get("mesh_h_max")
+                                        if isinstance(solver.get("mesh_h_max"), float) else None),
                        "ring_nodes": solver.get("ring_nodes", 6),
                        "pair_list": solver.get("pair_list", "all")},
         "particles_live_start_end": [int(na[0]), int(na[-1])],
         "reached_ns": round(float(t[-1]) * 1e9, 4), "t_end_ns": round(res["t_end"] * 1e9, 4),
         "steps": int(s[-1]), "mean_dt_s": float(t[-1] / s[-1]), "min_dt_s": float(dt.min()),
         "dt_limiter_steps": limits, "binding_dt_limit": max(limits, key=limits.get),
-        "wall_s": wall,
-        "s_per_step_vs_t_ns": _frame_costs(stem + ".frames", s, t, int(res["chunk_steps"]),
+        "wall_s": wall, "wall_source": wall_source if wall is not None else None,
+        "s_per_step_vs_t_ns": _frame_costs(stem + ".frames", s, t,
+                                           int(toml.get("run", {}).get("frame_every")
+                                               or res["chunk_steps"]),
                                            wall is not None),
         "per_ns": table,
         "series_0p1ns": {"t_ns": np.round(grid * 1e9, 4).tolist(),

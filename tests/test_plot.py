@@ -267,6 +267,29 @@ def test_summary_of_a_1d_slab_run(tmp_path):
     np.testing.assert_allclose(out["particle_power_W_m2"], np.sum(s * 1e5 * e), rtol=1e-9)
 
 
+def test_summary_of_a_bounded_run_leaves_out_the_free_space_field(tmp_path):
+    """A bounded scene (electrodes, mesh field): the summary does not evaluate the free-space
+    field and the centre power (which would be wrong there, and an O(N^2) ring sum), and says
+    so."""
+    from jaxspark import diagnostics
+    from jaxspark import io as jio
+    from jaxspark.state import make_state
+
+    path = str(tmp_path / "b.h5")
+    toml = ('scene = "x"\n[resolved]\ngeometry = "axisym"\n[resolved.boundary]\n'
+            'type = "Boundary"\ngeometry = "axisym"\nbox = [[0.0, 0.01], [0.0, 0.01]]\n'
+            'sides = [["r_max", "neumann", 0.0], ["z_min", "dirichlet", 0.0], '
+            '["z_max", "dirichlet", 1000.0]]\n[resolved.solver]\nfield_kernel = "cubic"\n'
+            '[[resolved.species]]\nname = "e"\ncharge_number = -1\n')
+    x = np.array([[1e-3, 5e-3], [2e-3, 6e-3]])
+    st = make_state(x, np.array([1e6, 2e6]), geometry="axisym", h=np.full(2, 1e-3))
+    with jio.H5MDWriter(path, n_particles=2, geometry="axisym", scene_toml=toml) as w:
+        w.append(st)
+    out = diagnostics.summary(jio.read_h5md(path))
+    assert "centre_power_W" not in out and "particle_power_W" not in out
+    assert "bounded scene" in out["centre"]["definition"]
+
+
 def _ring_lattice(spacing, fine_radius, levels):
     """Ring particles of the streamer scene's band lattice: centres (N, 2), h (N,), and the exact
     ring volumes pi (r_hi^2 - r_lo^2) (z_hi - z_lo) of their cells."""

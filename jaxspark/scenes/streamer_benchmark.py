@@ -32,7 +32,10 @@ steps, so at least every 0.1 ns): ``max_field`` max |E| on the mesh [V/m], ``max
 between mesh nodes), ``streamer_length`` L = 1.25 cm - z(max|E|) [m], ``max_electron_density``
 (electrons deposited on the mesh) [m^-3], and from the run driver ``electrode_current`` (A, per
 electrode z_min, z_max; the absorbed charge per second, not the induced current) and
-``electrode_charge`` (C).
+``electrode_charge`` (C). A compiled chunk is one observation block (``chunk_steps`` = 5, a
+frame of ``jaxspark run`` every 5 steps): chunks of four blocks hung for good at 17 685 and
+35 925 particles (every thread waiting, in the first or second chunk, 3 of 3 runs), chunks of
+one block did not (see jaxspark._dispatch).
 
 Numerics of the pair sums and the mesh: ``ring_nodes`` (default 3) Gauss nodes per panel of
 the ring-averaged SPH kernel; ``pair_list`` "mobile" (cases 1 and 2): the neighbour list leaves
@@ -300,7 +303,7 @@ def streamer_benchmark(*, case: int = 1, voltage: float = VOLTAGE, spacing: floa
         species=(electron, pos_ion, neg_ion), initial=init, boundary=bnd, space_charge=True,
         chemistry=mech, gas=Gas(number_density=N1_ANALYTIC), solver=solver, t_end=T,
         photoionisation=Photoionisation() if case == 3 else None,
-        observe_every=5, chunk_steps=20, seed=seed, observers=observers,
+        observe_every=5, chunk_steps=5, seed=seed, observers=observers,
         plot_observables=(("max_field", "max |E|"), ("max_field_z", "z of max |E|"),
                           ("max_electron_density", "max n_e"),
                           ("electrode_current", "current into the electrodes")),
