@@ -27,7 +27,7 @@ _SCENE_PARTS = ("Scene", "ParticleSpecies", "Transport", "Gas", "ExternalField",
 def __getattr__(name: str):
     """Every public name is imported on first access (PEP 562), so ``import jaxspark`` (and the
     CLI's ``summary``, which reads files with h5py and numpy only) does not import JAX."""
-    if name not in ("__version__",) and not name.startswith("__"):
+    if name in __all__ and name not in ("__version__", "units"):  # not for submodule imports
         from ._dispatch import synchronous_cpu_dispatch
 
         synchronous_cpu_dispatch()  # before anything makes JAX arrays (jaxspark._dispatch)

@@ -15,7 +15,7 @@ dispatch with callbacks in loops) and 24255 (callbacks whose inputs pass through
 asks for synchronous dispatch (read when the CPU client is created) at import of the modules
 that make arrays or add the callbacks, and warns once if a CPU client already exists with
 asynchronous dispatch (then set ``jax.config.update("jax_cpu_enable_async_dispatch", False)``
-before the first JAX computation, or ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``).
+before the first JAX computation).
 """
 
 from __future__ import annotations

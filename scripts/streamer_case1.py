@@ -179,23 +179,34 @@ def figure(runs: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
-    for name, run in runs.items():
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.6))
+    # colour by head spacing (finer: darker), line style by time step / drift scheme / case
+    sp = sorted({r["resolution"]["spacing_m"] for r in runs.values()})
+    cmap = plt.get_cmap("viridis")
+    colour = {v: cmap(0.9 * (1 - i / max(len(sp) - 1, 1))) for i, v in enumerate(sp)}
+    for name, run in sorted(runs.items(), key=lambda kv: -kv[1]["resolution"]["spacing_m"]):
         ser = run["series_0p1ns"]
         t = np.asarray(ser["t_ns"])
-        ax[0].plot(t, np.asarray(ser["max_field_V_m"]) / 1e6, label=label_of(run))
-        ax[1].plot(t, np.asarray(ser["max_field_z_m"]) * 1e3)
-        ax[2].plot(t, np.asarray(ser["velocity_m_s"]) / 1e5)
+        r = run["resolution"]
+        style = ("--" if r["dt_max_s"] < 2e-11 else ":" if r["drift_scheme"] == "explicit"
+                 else "-.") if (r["dt_max_s"] < 2e-11 or r["drift_scheme"] == "explicit"
+                                or run["overrides"].get("case", 1) != 1) else "-"
+        kw = dict(color=colour[r["spacing_m"]], ls=style, lw=1.0)
+        ax[0].plot(t, np.asarray(ser["max_field_V_m"]) / 1e6, label=label_of(run), **kw)
+        ax[1].plot(t, np.asarray(ser["max_field_z_m"]) * 1e3, **kw)
+        Ls, tg = np.asarray(ser["length_m"]), t * 1e-9
+        v1 = [_window_velocity(tg, Ls, i, 5) for i in range(len(tg))]
+        ax[2].plot(t, np.asarray(v1) / 1e5, **kw)
     ax[0].set_ylabel("max |E| [MV/m]")
     ax[1].set_ylabel("z of max |E| [mm]")
-    ax[2].set_ylabel("dL/dt [10^5 m/s]")
+    ax[2].set_ylabel("dL/dt over 1 ns [10^5 m/s]")
     for a in ax:
         a.set_xlabel("t [ns]")
         a.grid(alpha=0.3)
     h, lab = ax[0].get_legend_handles_labels()
-    ax[1].legend(h, lab, fontsize=7, loc="lower left")
+    fig.legend(h, lab, fontsize=6.5, loc="lower center", ncol=3, frameon=False)
     fig.suptitle("streamer-benchmark case 1 (jaxspark runs; scripts/streamer_case1.py)")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.2, 1, 1))
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     fig.savefig(path, dpi=110)
 
