@@ -163,15 +163,24 @@ def _flag(carry, name) -> bool:
         return False
 
 
-def _grow_for_spawns(scene: Scene, state: State, carry, tries: int, max_tries: int):
+def _without_spare(scene: Scene) -> Scene:
+    """``scene`` with Solver.spare_capacity at its default: the compiled step does not depend
+    on it, so scenes that differ only there share one compiled chunk."""
+    default = next(f.default for f in dataclasses.fields(scene.solver) if f.name == "spare_capacity")
+    if scene.solver.spare_capacity == default:
+        return scene
+    return dataclasses.replace(scene, solver=dataclasses.replace(scene.solver, spare_capacity=default))
+
+
+def _grow_for_spawns(scene: Scene, state: State, carry, tries: int, max_tries: int, spare: float):
     """(grown State, its neighbour list) after spawned products found no free slot in a chunk
-    (jaxspark.products); ValueError naming the reactions and species when
-    Solver.spare_capacity is 0. Host function."""
+    (jaxspark.products): grown by the factor 1 + ``spare`` (the run's Solver.spare_capacity);
+    ValueError naming the reactions and species when ``spare`` is 0. Host function."""
     from . import capacity
     from .products import spawn_error
     from .transport import scene_mechanism
 
-    spare = float(scene.solver.spare_capacity)
+    spare = float(spare)
     if spare <= 0:
         raise ValueError(spawn_error(scene, scene_mechanism(scene),
                                      np.asarray(carry.get("spawn_need", []), bool)))
@@ -238,12 +247,16 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
         if need > state.positions.shape[0]:  # room for what the Regions ask, before compiling
             state = grown_state(refinement, state, 1.25 * need / state.positions.shape[0])
     if carry is None:
-        carry = _compiled_init_carry(scene.without_setup())(state)
+        carry = _compiled_init_carry(_without_spare(scene.without_setup()))(state)
     chunk_steps = int(chunk_steps or scene.chunk_steps)
     n_blocks, k = chunk_shape(scene, chunk_steps)
     # compile against the scene's compiled part only: a new seed (or a refitted tip charge)
     # reuses the compiled chunk instead of recompiling it
     dyn, dyn_params = scene.compiled_part(params)
+    # the step never reads Solver.spare_capacity (only the driver does, when spawned products
+    # overflow): read it from the scene, and key the compiled chunk on the Solver default
+    spare = float(scene.solver.spare_capacity)
+    dyn = _without_spare(dyn)
     stepper = make_step(dyn)
     nbrs = stepper.neighbors(state)
     t_stop = jnp.asarray(np.inf if t_end is None else float(t_end), state.positions.dtype)
@@ -262,7 +275,8 @@ def iterate(scene: Scene, params=None, *, t_end: Optional[float] = None,
             (new, nbrs_new, carry_new), obs = fn(state, dyn_params, nbrs, carry, t_stop, step_stop)
             if _flag(carry_new, "spawn_overflow"):
                 tries += 1
-                state, nbrs = _grow_for_spawns(dyn, state, carry_new, tries, max_reallocations)
+                state, nbrs = _grow_for_spawns(dyn, state, carry_new, tries, max_reallocations,
+                                               spare)
                 stepper = make_step(dyn)
                 continue
             if _flag(carry_new, "field_overflow"):

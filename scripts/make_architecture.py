@@ -33,7 +33,7 @@ LAYERS: Tuple[Tuple[str, str, Tuple[str, ...]], ...] = (
      "and the bounded mesh field of a scene)",
      ("jaxspark.sph", "jaxspark.sph_engine", "jaxspark.sph_axis",
       "jaxspark.neighbors", "jaxspark.profiles", "jaxspark.field",
-      "jaxspark.field.*", "jaxspark.bounded", "jaxspark.rz_maps")),
+      "jaxspark.field.*", "jaxspark.field._mesh_inputs", "jaxspark.bounded", "jaxspark.rz_maps")),
     ("physics", "transport coefficients, chemistry, particle refinement, photoionisation",
      ("jaxspark.transport", "jaxspark.chemistry", "jaxspark.chemistry.*", "jaxspark.refine",
       "jaxspark.chemistry_coupling", "jaxspark.products", "jaxspark.photo")),

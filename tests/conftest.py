@@ -4,14 +4,38 @@
 plus the child processes it waited for: notebook kernels, CLI subprocesses) and its wall
 seconds, setup + call + teardown; CPU time does not depend on what else the machine runs, so
 it is what scripts/suite_cpu.py sums per file (docs/benchmarks/suite.json).
+
+One JAX persistent compilation cache for the session: a fresh temporary directory, made by the
+first pytest process (the xdist controller) and handed through the environment to the workers
+and to every child process (CLI subprocesses, the notebook kernel), removed at its exit. A
+program compiled by one of them (a scene's set-up, a step) is then loaded by the others instead
+of compiled again; nothing outlives the session. ``JAXSPARK_TEST_JAX_CACHE=0``: no cache (every
+process compiles for itself); an already set ``JAX_COMPILATION_CACHE_DIR`` is used as it is.
 """
 
+import atexit
 import json
 import os
 import resource
+import shutil
+import tempfile
 import time
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+
+def _session_compilation_cache():
+    if os.environ.get("JAXSPARK_TEST_JAX_CACHE", "1") == "0":
+        return
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        path = tempfile.mkdtemp(prefix="jaxspark-test-jax-cache-")
+        owner = os.getpid()
+        atexit.register(lambda: os.getpid() == owner and shutil.rmtree(path, ignore_errors=True))
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+
+_session_compilation_cache()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -20,6 +44,10 @@ jax.config.update("jax_enable_x64", True)
 # before any computation creates the CPU client: the host neighbour searches inside compiled
 # chunks need synchronous dispatch (jaxspark._dispatch)
 jax.config.update("jax_cpu_enable_async_dispatch", False)
+if os.environ.get("JAX_COMPILATION_CACHE_DIR") and os.environ.get("JAXSPARK_TEST_JAX_CACHE", "1") != "0":
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 _CPU_LOG = os.environ.get("JAXSPARK_TEST_CPU_LOG")
 

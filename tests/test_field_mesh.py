@@ -312,18 +312,20 @@ def test_grad_matches_finite_differences_and_jit_vmap():
         return jnp.sum(e[:, 0] * jnp.arange(6.0)) + jnp.sum(e[:, 1] ** 2) * 1e-6
 
     gp, gq = jax.jit(jax.grad(loss, argnums=(0, 1)))(pos, q)
+    lj = jax.jit(loss)  # the differences: one compile instead of op-by-op calls
     eps = 1e-8
     for i, c in [(0, 0), (2, 1), (4, 0)]:
         dp = jnp.zeros_like(pos).at[i, c].set(eps)
-        fd = (loss(pos + dp, q) - loss(pos - dp, q)) / (2 * eps)
+        fd = (lj(pos + dp, q) - lj(pos - dp, q)) / (2 * eps)
         np.testing.assert_allclose(gp[i, c], fd, rtol=2e-5)
     dq = jnp.zeros_like(q).at[3].set(1e-16)
-    fd = (loss(pos, q + dq) - loss(pos, q - dq)) / 2e-16
+    fd = (lj(pos, q + dq) - lj(pos, q - dq)) / 2e-16
     np.testing.assert_allclose(gq[3], fd, rtol=1e-6)
     qs = jnp.stack([q, 2 * q, -q])
-    vm = jax.vmap(lambda c: jf.electric_field(pos, c, method="mesh", **kw))(qs)
+    field = jax.jit(lambda c: jf.electric_field(pos, c, method="mesh", **kw))
+    vm = jax.jit(jax.vmap(field))(qs)
     for k in range(3):
-        np.testing.assert_allclose(vm[k], jf.electric_field(pos, qs[k], method="mesh", **kw), rtol=1e-12, atol=1e-6)
+        np.testing.assert_allclose(vm[k], field(qs[k]), rtol=1e-12, atol=1e-6)
 
 
 def test_helmholtz_grad_in_lambda():

@@ -42,7 +42,9 @@ import numpy as np
 
 from ..kernels import get_kernel
 from ..units import EPS0
+from .._checks import concrete
 from . import mesh_box as _box
+from ._mesh_inputs import check_particles, check_stencil, check_targets, masked, smoothing_bound
 from .boundary import Boundary
 
 __all__ = [
@@ -538,65 +540,19 @@ _pipeline_jit = jax.jit(_pipeline, static_argnames=("layout", "kernel", "widths"
 # ------------------------------------------------------------------------------------------------
 # validation
 # ------------------------------------------------------------------------------------------------
-def _concrete(x):
-    if isinstance(x, jax.core.Tracer):
-        return None
-    try:
-        return np.asarray(x)
-    except Exception:  # pragma: no cover
-        return None
-
-
 def check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask, name="positions"):
     """Validate and return (layout, kernel name, stencil widths)."""
     check_solver_support(boundary)
-    geometry = boundary.geometry
-    shp = tuple(jnp.shape(positions))
-    if len(shp) != 2 or shp[1] != 2:
-        raise ValueError(f"{name}: expected shape (N, 2) for geometry {geometry!r}, got {shp}")
-    n = shp[0]
-    if tuple(jnp.shape(charges)) != (n,):
-        raise ValueError(f"charges: expected shape ({n},), got {tuple(jnp.shape(charges))}")
-    if kernel not in MESH_KERNELS:
-        raise ValueError(
-            f"kernel: method='mesh' deposits with a compact SPH kernel; expected one of {list(MESH_KERNELS)}, got {kernel!r}"
-        )
-    if h is None:
-        raise ValueError("h: method='mesh' needs the smoothing length h (scalar or (N,)) in m")
-    if jnp.shape(h) not in ((), (n,)):
-        raise ValueError(f"h: expected a scalar or shape ({n},), got shape {jnp.shape(h)}")
-    if mask is not None and tuple(jnp.shape(mask)) != (n,):
-        raise ValueError(f"mask: expected shape ({n},) of bool, got {tuple(jnp.shape(mask))}")
+    check_particles(positions, charges, kernel, h, mask, dim=2, geometry=boundary.geometry,
+                    kernels=MESH_KERNELS, name=name)
     boundary.check_mesh(mesh)
     layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
-    hv = _concrete(h)
     k = get_kernel(kernel)
-    if hv is not None:
-        if not (np.all(np.isfinite(hv)) and np.all(hv > 0)):
-            raise ValueError(f"h: expected finite smoothing lengths > 0 m, got {np.ravel(hv)[:3].tolist()}")
-        boundary.check_mesh(mesh, h_min=float(np.min(hv)))
-        hmax = float(np.max(hv))
-        if h_max is not None and hmax > float(h_max) * (1 + 1e-12):
-            raise ValueError(f"h_max: {h_max!r} m is below the largest h = {hmax!r} m")
-        hmax = hmax if h_max is None else float(h_max)
-    elif h_max is None:
-        raise ValueError(
-            "h_max: h is traced (under jit / grad), so the static stencil size cannot be read from it; "
-            "pass h_max= (a float >= every h, m)"
-        )
-    else:
-        hmax = float(h_max)
+    _, hmax = smoothing_bound(boundary, mesh, h, h_max)
     widths = stencil_width(layout, k.support * hmax)
-    for w, nn, c in zip(widths, layout.mesh, boundary.coords):
-        if w >= nn:
-            raise ValueError(f"mesh: the kernel stencil ({w} points along {c}) must be smaller than the mesh ({nn})")
+    check_stencil(widths, layout.mesh, boundary.coords)
     boundary.check_contains(positions, name)
     return layout, k.name, widths
-
-
-def _masked(charges, mask):
-    charges = jnp.asarray(charges)
-    return charges if mask is None else jnp.where(mask, charges, jnp.zeros_like(charges))
 
 
 def _dtype(positions):
@@ -613,7 +569,7 @@ def _at_particles(positions, charges, boundary, mesh, kernel, h, h_max, mask, ge
     dt = _dtype(positions)
     pos = jnp.asarray(positions, dt)
     hh = jnp.asarray(h, dt)
-    return _pipeline_jit(pos, jnp.asarray(_masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
+    return _pipeline_jit(pos, jnp.asarray(masked(charges, mask), dt), hh, pos, hh, layout=layout, kernel=kname,
                          widths=widths, twidths=widths, bilinear=False, same=True)
 
 
@@ -650,24 +606,10 @@ def electric_potential(positions, charges, *, boundary: Boundary, mesh, kernel: 
 
 
 def _targets_args(targets, positions, layout, kname, h, target_h, h_max):
-    dt = _dtype(positions)
-    t = jnp.asarray(targets, dt)
-    if tuple(t.shape[1:]) != (2,) or t.ndim != 2:
-        raise ValueError(f"targets: expected shape (M, 2), got {tuple(t.shape)}")
-    layout.boundary.check_contains(targets, "targets")
-    if target_h is None:
-        return t, jnp.asarray(1.0, dt), (2, 2), True
-    tv = _concrete(target_h)
-    if jnp.shape(target_h) not in ((), (t.shape[0],)):
-        raise ValueError(f"target_h: expected a scalar or shape ({t.shape[0]},), got {jnp.shape(target_h)}")
-    if tv is not None:
-        layout.boundary.check_mesh(layout.mesh, h_min=float(np.min(tv)))
-        hm = float(np.max(tv))
-    elif h_max is not None:
-        hm = float(h_max)
-    else:
-        raise ValueError("h_max: target_h is traced; pass h_max= (a float >= every target_h, m)")
-    return t, jnp.asarray(target_h, dt), stencil_width(layout, get_kernel(kname).support * hm), False
+    t, _, hm = check_targets(targets, _dtype(positions), 2, layout.boundary, layout.mesh, target_h, h_max)
+    if hm is None:
+        return t, jnp.asarray(1.0, t.dtype), (2, 2), True
+    return t, jnp.asarray(target_h, t.dtype), stencil_width(layout, get_kernel(kname).support * hm), False
 
 
 def field_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: str = "cubic", h=None,
@@ -682,7 +624,7 @@ def field_at(targets, positions, charges, *, boundary: Boundary, mesh, kernel: s
     layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
     t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
     dt = _dtype(positions)
-    return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(_masked(charges, mask), dt), jnp.asarray(h, dt), t,
+    return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(masked(charges, mask), dt), jnp.asarray(h, dt), t,
                          th, layout=layout, kernel=kname, widths=widths, twidths=tw, bilinear=bil)[1]
 
 
@@ -697,7 +639,7 @@ def potential_at(targets, positions, charges, *, boundary: Boundary, mesh, kerne
     layout, kname, widths = check_mesh_args(positions, charges, boundary, mesh, kernel, h, h_max, mask)
     t, th, tw, bil = _targets_args(targets, positions, layout, kname, h, target_h, h_max)
     dt = _dtype(positions)
-    return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(_masked(charges, mask), dt), jnp.asarray(h, dt), t,
+    return _pipeline_jit(jnp.asarray(positions, dt), jnp.asarray(masked(charges, mask), dt), jnp.asarray(h, dt), t,
                          th, layout=layout, kernel=kname, widths=widths, twidths=tw, bilinear=bil)[0]
 
 
@@ -739,7 +681,7 @@ def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
     src = src.astype(jnp.result_type(src, float))
     if tuple(src.shape) != layout.shape:
         raise ValueError(f"source: expected the mesh shape {layout.shape} (n0 cells, n1 + 1 nodes), got {tuple(src.shape)}")
-    lv = _concrete(lam)
+    lv = concrete(lam)
     if lv is not None and not (np.ndim(lv) == 0 and np.isfinite(lv) and lv >= 0):
         raise ValueError(f"lam: expected a scalar screening constant >= 0 1/m, got {lam!r}")
     lam = jnp.asarray(lam, src.dtype)
@@ -777,7 +719,7 @@ def interpolate(values, points, *, boundary: Boundary, mesh, kind: str = "scalar
     if kernel is None:
         widths, bil, hh = (2, 2), True, jnp.asarray(1.0, pts.dtype)
     else:
-        hv = _concrete(h)
+        hv = concrete(h)
         hm = float(np.max(hv)) if hv is not None else float(h_max)
         widths, bil, hh = stencil_width(layout, get_kernel(kernel).support * hm), False, jnp.asarray(h, pts.dtype)
     flat, w, _, qs, _, _, ps, po = stencil_weights(pts, layout, widths, hh, kernel, bil)

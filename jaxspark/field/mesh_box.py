@@ -46,6 +46,8 @@ import numpy as np
 
 from ..kernels import get_kernel
 from ..units import EPS0
+from .._checks import concrete
+from ._mesh_inputs import check_particles, check_stencil, check_targets, masked, smoothing_bound
 from .boundary import Boundary
 
 __all__ = [
@@ -529,18 +531,9 @@ _pipeline_jit = jax.jit(_pipeline, static_argnames=("layout", "kernel", "widths"
 # ------------------------------------------------------------------------------------------------
 # validation and public API (called by jaxspark.field.mesh for boundaries this module handles)
 # ------------------------------------------------------------------------------------------------
-def _concrete(x):
-    if isinstance(x, jax.core.Tracer):
-        return None
-    try:
-        return np.asarray(x)
-    except Exception:  # pragma: no cover
-        return None
-
-
 def _check_open_support(layout, points, hv, support, name):
     """Open boxes: every kernel support must lie inside the box (no mesh beyond it)."""
-    p = _concrete(points)
+    p = concrete(points)
     if not layout.open or p is None or hv is None:
         return
     rad = support * np.broadcast_to(hv, (p.shape[0],))
@@ -558,74 +551,27 @@ def _check_open_support(layout, points, hv, support, name):
 def check_box_args(positions, charges, boundary, mesh, kernel, h, h_max, mask, kernels, name="positions"):
     """Validate and return (layout, kernel name, stencil widths)."""
     check_box_support(boundary)
-    dim = _DIM[boundary.geometry]
-    shp = tuple(jnp.shape(positions))
-    if len(shp) != 2 or shp[1] != dim:
-        raise ValueError(f"{name}: expected shape (N, {dim}) for geometry {boundary.geometry!r}, got {shp}")
-    n = shp[0]
-    if tuple(jnp.shape(charges)) != (n,):
-        raise ValueError(f"charges: expected shape ({n},), got {tuple(jnp.shape(charges))}")
-    if kernel not in kernels:
-        raise ValueError(
-            f"kernel: method='mesh' deposits with a compact SPH kernel; expected one of {list(kernels)}, got {kernel!r}")
-    if h is None:
-        raise ValueError("h: method='mesh' needs the smoothing length h (scalar or (N,)) in m")
-    if jnp.shape(h) not in ((), (n,)):
-        raise ValueError(f"h: expected a scalar or shape ({n},), got shape {jnp.shape(h)}")
-    if mask is not None and tuple(jnp.shape(mask)) != (n,):
-        raise ValueError(f"mask: expected shape ({n},) of bool, got {tuple(jnp.shape(mask))}")
+    check_particles(positions, charges, kernel, h, mask, dim=_DIM[boundary.geometry],
+                    geometry=boundary.geometry, kernels=kernels, name=name)
     boundary.check_mesh(mesh)
     layout = BoxLayout(boundary, tuple(int(m) for m in mesh))
     k = get_kernel(kernel)
-    hv = _concrete(h)
-    if hv is not None:
-        if not (np.all(np.isfinite(hv)) and np.all(hv > 0)):
-            raise ValueError(f"h: expected finite smoothing lengths > 0 m, got {np.ravel(hv)[:3].tolist()}")
-        boundary.check_mesh(mesh, h_min=float(np.min(hv)))
-        hmax = float(np.max(hv))
-        if h_max is not None and hmax > float(h_max) * (1 + 1e-12):
-            raise ValueError(f"h_max: {h_max!r} m is below the largest h = {hmax!r} m")
-        hmax = hmax if h_max is None else float(h_max)
-    elif h_max is None:
-        raise ValueError("h_max: h is traced (under jit / grad), so the static stencil size cannot be read from it; "
-                         "pass h_max= (a float >= every h, m)")
-    else:
-        hmax = float(h_max)
+    hv, hmax = smoothing_bound(boundary, mesh, h, h_max)
     widths = stencil_widths(layout, k.support * hmax)
-    for w, nn, c in zip(widths, layout.mesh, boundary.coords):
-        if w >= nn:
-            raise ValueError(f"mesh: the kernel stencil ({w} points along {c}) must be smaller than the mesh ({nn})")
+    check_stencil(widths, layout.mesh, boundary.coords)
     boundary.check_contains(positions, name)
     _check_open_support(layout, positions, hv, k.support, name)
     return layout, k.name, widths
 
 
 def _targets(targets, positions, layout, kname, target_h, h_max):
-    dt = jnp.result_type(positions, float)
-    t = jnp.asarray(targets, dt)
-    if t.ndim != 2 or t.shape[1] != layout.dim:
-        raise ValueError(f"targets: expected shape (M, {layout.dim}), got {tuple(t.shape)}")
-    layout.boundary.check_contains(targets, "targets")
-    if target_h is None:
-        return t, jnp.asarray(1.0, dt), (2,) * layout.dim, True
-    if jnp.shape(target_h) not in ((), (t.shape[0],)):
-        raise ValueError(f"target_h: expected a scalar or shape ({t.shape[0]},), got {jnp.shape(target_h)}")
-    tv = _concrete(target_h)
-    if tv is not None:
-        layout.boundary.check_mesh(layout.mesh, h_min=float(np.min(tv)))
-        hm = float(np.max(tv))
-    elif h_max is not None:
-        hm = float(h_max)
-    else:
-        raise ValueError("h_max: target_h is traced; pass h_max= (a float >= every target_h, m)")
+    t, tv, hm = check_targets(targets, jnp.result_type(positions, float), layout.dim, layout.boundary,
+                              layout.mesh, target_h, h_max)
+    if hm is None:
+        return t, jnp.asarray(1.0, t.dtype), (2,) * layout.dim, True
     k = get_kernel(kname)
     _check_open_support(layout, targets, tv, k.support, "targets")
-    return t, jnp.asarray(target_h, dt), stencil_widths(layout, k.support * hm), False
-
-
-def _masked(charges, mask):
-    charges = jnp.asarray(charges)
-    return charges if mask is None else jnp.where(mask, charges, jnp.zeros_like(charges))
+    return t, jnp.asarray(target_h, t.dtype), stencil_widths(layout, k.support * hm), False
 
 
 def _run(positions, charges, boundary, mesh, kernel, h, h_max, mask, kernels, targets=None, target_h=None):
@@ -633,7 +579,7 @@ def _run(positions, charges, boundary, mesh, kernel, h, h_max, mask, kernels, ta
     dt = jnp.result_type(positions, float)
     pos = jnp.asarray(positions, dt)
     hh = jnp.asarray(h, dt)
-    q = jnp.asarray(_masked(charges, mask), dt)
+    q = jnp.asarray(masked(charges, mask), dt)
     if targets is None:
         return _pipeline_jit(pos, q, hh, pos, hh, layout=layout, kernel=kname, widths=widths, twidths=widths,
                              bilinear=False, same=True)
@@ -681,7 +627,7 @@ def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
     src = src.astype(jnp.result_type(src, float))
     if tuple(src.shape) != layout.shape:
         raise ValueError(f"source: expected the mesh shape {layout.shape} (cells per coordinate), got {tuple(src.shape)}")
-    lv = _concrete(lam)
+    lv = concrete(lam)
     if lv is not None and not (np.ndim(lv) == 0 and np.isfinite(lv) and lv >= 0):
         raise ValueError(f"lam: expected a scalar screening constant >= 0 1/m, got {lam!r}")
     if layout.open and layout.dim == 2 and not (lv is not None and float(lv) == 0.0):
@@ -711,7 +657,7 @@ def interpolate(values, points, *, boundary, mesh, kind="scalar", kernel=None, h
     if kernel is None:
         widths, bil, hh = (2,) * layout.dim, True, jnp.asarray(1.0, pts.dtype)
     else:
-        hv = _concrete(h)
+        hv = concrete(h)
         hm = float(np.max(hv)) if hv is not None else float(h_max)
         widths, bil, hh = stencil_widths(layout, get_kernel(kernel).support * hm), False, jnp.asarray(h, pts.dtype)
     return _interp_jit(jnp.asarray(values), pts, hh, layout, widths, kernel, bil, kind == "potential")
