@@ -62,15 +62,32 @@ def test_eta2_continuous_at_branch_point():
     assert np.ptp(eta2_over_n_cm2) < 1e-4 * eta2_over_n_cm2[1]
 
 
+def _published_attachment_frequency(e_v_cm, n_cm3):
+    """nu_a = (eta2 + eta3) |W_e| [1/s] from the fits as published in Morrow R and Lowke J J 1997
+    J. Phys. D 30 614, appendix (dry air; x = E/N in V cm^2, W_e in cm/s, eta in 1/cm, N in cm^-3):
+    |W_e| = 6.87e22 x + 3.38e4 (x <= 2.6e-17), 7.2973e21 x + 1.63e6 (x <= 1e-16),
+            1.03e22 x + 1.3e6 (x <= 2e-15), 7.4e21 x + 7.1e6 (x > 2e-15);
+    eta2/N = 6.089e-4 x - 2.893e-19 (x <= 1.05e-15, and >= 0), 8.889e-5 x + 2.567e-19 (above);
+    eta3/N^2 = 4.7778e-59 x^-1.2749."""
+    x = e_v_cm / n_cm3
+    w = (6.87e22 * x + 3.38e4 if x <= 2.6e-17 else 7.2973e21 * x + 1.63e6 if x <= 1e-16
+         else 1.03e22 * x + 1.3e6 if x <= 2e-15 else 7.4e21 * x + 7.1e6)
+    eta2 = max(6.089e-4 * x - 2.893e-19, 0.0) if x <= 1.05e-15 else 8.889e-5 * x + 2.567e-19
+    eta3 = 4.7778e-59 * x**-1.2749
+    return (eta2 * n_cm3 + eta3 * n_cm3**2) * w
+
+
 def test_frequencies_and_times():
-    """docs/physics/air.md section 4: nu_eff(50 kV/cm) = 2.680e9 1/s (x14.58 in 1 ns), tau_a(5 kV/cm) =
-    96.4 ns, tau_a(20 kV/cm) = 19.2 ns, Raether-Meek ~0.15-0.16 cm at 50 kV/cm."""
+    """docs/physics/air.md section 4: nu_eff(50 kV/cm) = 2.680e9 1/s (x14.58 in 1 ns), tau_a at
+    5 kV/cm (three-body attachment only, 96.4 ns) and 20 kV/cm (both, 19.2 ns) from the fits as
+    published (:func:`_published_attachment_frequency`; 1e-9: away from the blended branch
+    switches the package evaluates the same fits), Raether-Meek ~0.15-0.16 cm at 50 kV/cm."""
     c = air.morrow_lowke(50e5, N_SI)
     assert float(c.effective_ionization_frequency) == pytest.approx(2.680e9, rel=1e-3)
     assert np.exp(float(c.effective_ionization_frequency) * 1e-9) == pytest.approx(14.58, rel=1e-3)
-    assert 1 / float(air.morrow_lowke(5e5, N_SI).attachment_frequency) == pytest.approx(96.4e-9, rel=1e-3)
-    # rel 3e-3: the reference is quoted to 3 digits (19.2 ns = 19.15-19.25 ns); computed 19.153 ns
-    assert 1 / float(air.morrow_lowke(20e5, N_SI).attachment_frequency) == pytest.approx(19.2e-9, rel=3e-3)
+    for e_kv in (5.0, 20.0):
+        nu_a = float(air.morrow_lowke(e_kv * 1e5, N_SI).attachment_frequency)
+        assert nu_a == pytest.approx(_published_attachment_frequency(e_kv * 1e3, N_CM3), rel=1e-9), e_kv
     x_rm = 18.0 / float(c.alpha - c.eta)
     assert 0.12e-2 < x_rm < 0.16e-2
 
