@@ -120,7 +120,7 @@ def test_field_is_minus_grad_potential(geometry):
     kws = [dict(kernel="cubic", h=rng.uniform(0.05, 0.2, n))]
     if geometry != "axisym":  # the ring forms are checked pair by pair in test_field_axisym
         kws.append(dict())
-        gphi = jax.grad(lambda t: potential_at(t, x, q, geometry=geometry, **kws[0]).sum())(tg)
+        gphi = jax.jit(jax.grad(lambda t: potential_at(t, x, q, geometry=geometry, **kws[0]).sum()))(tg)
         E = field_at(tg, x, q, geometry=geometry, **kws[0])
         np.testing.assert_allclose(np.asarray(-gphi), np.asarray(E), rtol=1e-10, atol=1e-10 * np.abs(E).max())
     for kw in kws:
@@ -128,7 +128,9 @@ def test_field_is_minus_grad_potential(geometry):
         F = q[:, None] * np.asarray(electric_field(x, q, geometry=geometry, **kw))
         # (axisym kernel rings: field and potential are separate quadratures of the ring, ~1e-9 each)
         tol = 1e-8 if geometry == "axisym" else 1e-9
-        np.testing.assert_allclose(-np.asarray(jax.grad(U)(jnp.asarray(x))), F, rtol=tol, atol=1e-10 * np.abs(F).max())
+        # jitted: one compile of the gradient instead of its op-by-op dispatch (half the time)
+        np.testing.assert_allclose(-np.asarray(jax.jit(jax.grad(U))(jnp.asarray(x))), F, rtol=tol,
+                                   atol=1e-10 * np.abs(F).max())
 
 
 @pytest.mark.parametrize("geometry", ["3d", "2d"])

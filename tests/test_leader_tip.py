@@ -307,7 +307,7 @@ def test_multi_scene_and_registry():
 
     from jaxspark import capacity
 
-    roomy = sc.replace(solver=dataclasses.replace(sc.solver, neighbor_capacity=3.0))
+    roomy = sc.replace(solver=dataclasses.replace(sc.solver, neighbor_capacity=6.0))
     fin = simulate(roomy, n_steps=3, state=capacity.grow(st, 3.0)).state
     assert np.all(np.isfinite(np.asarray(fin.positions))) and np.all(np.isfinite(np.asarray(fin.counts)))
     # the zone electrons' products found no carrier within their hosts' support: spawned
