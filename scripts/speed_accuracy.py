@@ -25,7 +25,7 @@ accurate) drawn as a line and listed in the JSON:
    path; the diffrax paths in float32 fail at tight tolerance) and transport.
 6. ``streamer``: the case-1 runs of the positive-streamer benchmark recorded in
    docs/benchmarks/streamer_case1.json (scripts/streamer_case1.py; no run is made here):
-   max|E| and the streamer length L at 16 ns against the run's wall time, one point per
+   max|E| (mean over 15-16 ns) and the streamer length L at 16 ns against the run's wall time, one point per
    resolution (head spacing, mesh, mesh h cap) and time step; error relative to the finest run
    of the same time step (the reference: the finest run, not a converged solution).
 Also ``cost``: jaxpr equation count and XLA cost-analysis flops of the jitted step per physics
@@ -387,7 +387,16 @@ def section_streamer(quick: bool, path: str | None = None) -> dict:
     done = {k: v for k, v in runs.items() if any(p["t_ns"] == t_at for p in v["per_ns"])}
     ref_name = min(done, key=lambda k: (done[k]["resolution"]["spacing_m"],
                                         done[k]["resolution"]["dt_max_s"]))
-    at = lambda v: next(p for p in v["per_ns"] if p["t_ns"] == t_at)  # noqa: E731
+    def at(v):
+        """max|E| [MV/m] averaged over t_at - 1 .. t_at ns (it oscillates as the head crosses the
+        ion lattice rows) and L [mm] at t_at."""
+        ser = v["series_0p1ns"]
+        t = np.asarray(ser["t_ns"])
+        sel = (t >= t_at - 1 - 1e-9) & (t <= t_at + 1e-9)
+        L = next(p for p in v["per_ns"] if p["t_ns"] == t_at)["length_mm"]
+        return {"max_field_MV_m": float(np.mean(np.asarray(ser["max_field_V_m"])[sel])) / 1e6,
+                "length_mm": L}
+
     ref = at(done[ref_name])
     charts = {}
     for q, key in (("max_field", "max_field_MV_m"), ("length", "length_mm")):
@@ -398,8 +407,13 @@ def section_streamer(quick: bool, path: str | None = None) -> dict:
                               run=name, value=val, spacing_m=v["resolution"]["spacing_m"],
                               particles=v["particles_live_start_end"][0],
                               is_reference=name == ref_name))
-        charts[q] = finish_chart(pts, f"streamer case 1: {q} at {t_at} ns",
-                                 f"relative difference from the finest run ({ref_name})")
+        # the front among the compared runs (the reference, error 0 by definition, last)
+        pts.sort(key=lambda p: p["is_reference"])
+        chart = finish_chart([p for p in pts if not p["is_reference"]],
+                             f"streamer case 1: {q} at {t_at} ns",
+                             f"relative difference from the finest run ({ref_name})")
+        chart["points"] = pts
+        charts[q] = chart
     return {"quantities": charts, "reference": ref_name, "t_ns": t_at,
             "left_out": sorted(set(runs) - set(done)),
             "cut": ("the recorded runs (scripts/streamer_case1.py); the reference is the finest "
@@ -791,6 +805,7 @@ def figures(out: dict, figdir: str) -> list:
             ax.axvline(ref["wall_s"], color="grey", lw=0.8, ls=":", label=f"reference: {ref['label']}")
             _front_and_axes(ax, c, "wall time of the run to 16 ns (s, shared 2-core machine)",
                             "relative to the finest run")
+            ax.set_ylim(1e-2, 1.5)
         written.append(_save(fig, figdir, "speed_accuracy_streamer.png"))
     if "cost" in out:
         rows = out["cost"]["rows"]
