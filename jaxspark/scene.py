@@ -290,8 +290,8 @@ class Solver:
     "mobile" (pairs of two particles of immobile species are left out: their kernel terms feed
     only sums at an immobile particle over immobile neighbours, which no operator of such a
     scene reads; allowed only where that holds, see Scene: conservative coupling, no reactant
-    of an immobile species, no photoionisation, adapt_h, refinement, smoothing or
-    count-weighted density. The volumes and own densities the environment reports at
+    of an immobile species, no chemistry time-step limit, photoionisation, adapt_h,
+    refinement, smoothing or count-weighted density. The volumes and own densities the environment reports at
     immobile particles then come from their self term and mobile neighbours only);
     chemistry_method / chemistry_substeps: passed to jaxspark.chemistry.integrate;
     chemistry_coupling: "local" (eq. 5 as written: each particle's count changes by
@@ -675,6 +675,8 @@ class Scene:
         if self.chemistry is not None:
             if sv.chemistry_coupling != "conservative":
                 refuse(f"chemistry_coupling {sv.chemistry_coupling!r}")
+            if sv.limit_chemistry:
+                refuse("limit_chemistry evaluates each particle's own-species rate, ions included")
             from .transport import scene_mechanism
 
             mech = scene_mechanism(self)
