@@ -311,7 +311,7 @@ def _summary(traj, frame: int, centre_radius: float) -> dict:
         except (KeyError, ValueError) as exc:
             out["steady_state"] = {"evaluated": False, "error": str(exc)}
         return out
-    if resolved.get("boundary") and d["field"] is None:
+    if isinstance(resolved.get("boundary"), dict) and d["field"] is None:  # None is "none"
         # a bounded scene's field is the particle-mesh solve with its electrodes: the free-space
         # field of this summary would be wrong there (and an O(N^2) ring sum at N ~ 1e4-1e5)
         out = {"summary_frame": int(traj.step[frame]),
