@@ -100,3 +100,21 @@ def masked(charges, mask):
     """``charges`` as an array, 0 where ``mask`` is False (unchanged without a mask)."""
     charges = jnp.asarray(charges)
     return charges if mask is None else jnp.where(mask, charges, jnp.zeros_like(charges))
+
+
+def check_source(source, shape: tuple, layout_words: str):
+    """The source as a float array of the mesh shape (``layout_words`` says what the shape
+    counts, for the error)."""
+    src = jnp.asarray(source)
+    src = src.astype(jnp.result_type(src, float))
+    if tuple(src.shape) != shape:
+        raise ValueError(f"source: expected the mesh shape {shape} ({layout_words}), got {tuple(src.shape)}")
+    return src
+
+
+def check_screening(lam):
+    """lam's concrete value (None where traced) after checking a concrete one is a scalar >= 0."""
+    lv = concrete(lam)
+    if lv is not None and not (np.ndim(lv) == 0 and np.isfinite(lv) and lv >= 0):
+        raise ValueError(f"lam: expected a scalar screening constant >= 0 1/m, got {lam!r}")
+    return lv

@@ -44,7 +44,8 @@ from ..kernels import get_kernel
 from ..units import EPS0
 from .._checks import concrete
 from . import mesh_box as _box
-from ._mesh_inputs import check_particles, check_stencil, check_targets, masked, smoothing_bound
+from ._mesh_inputs import (check_particles, check_screening, check_source, check_stencil,
+                           check_targets, masked, smoothing_bound)
 from .boundary import Boundary
 
 __all__ = [
@@ -677,13 +678,8 @@ def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
     check_solver_support(boundary)
     boundary.check_mesh(mesh)
     layout = MeshLayout(boundary, tuple(int(m) for m in mesh))
-    src = jnp.asarray(source)
-    src = src.astype(jnp.result_type(src, float))
-    if tuple(src.shape) != layout.shape:
-        raise ValueError(f"source: expected the mesh shape {layout.shape} (n0 cells, n1 + 1 nodes), got {tuple(src.shape)}")
-    lv = concrete(lam)
-    if lv is not None and not (np.ndim(lv) == 0 and np.isfinite(lv) and lv >= 0):
-        raise ValueError(f"lam: expected a scalar screening constant >= 0 1/m, got {lam!r}")
+    src = check_source(source, layout.shape, "n0 cells, n1 + 1 nodes")
+    check_screening(lam)
     lam = jnp.asarray(lam, src.dtype)
     return _solve_jit(src, lam * lam, layout)
 

@@ -47,7 +47,8 @@ import numpy as np
 from ..kernels import get_kernel
 from ..units import EPS0
 from .._checks import concrete
-from ._mesh_inputs import check_particles, check_stencil, check_targets, masked, smoothing_bound
+from ._mesh_inputs import (check_particles, check_screening, check_source, check_stencil,
+                           check_targets, masked, smoothing_bound)
 from .boundary import Boundary
 
 __all__ = [
@@ -623,13 +624,8 @@ def helmholtz_solve(source, lam, *, boundary: Boundary, mesh):
     check_box_support(boundary)
     boundary.check_mesh(mesh)
     layout = BoxLayout(boundary, tuple(int(m) for m in mesh))
-    src = jnp.asarray(source)
-    src = src.astype(jnp.result_type(src, float))
-    if tuple(src.shape) != layout.shape:
-        raise ValueError(f"source: expected the mesh shape {layout.shape} (cells per coordinate), got {tuple(src.shape)}")
-    lv = concrete(lam)
-    if lv is not None and not (np.ndim(lv) == 0 and np.isfinite(lv) and lv >= 0):
-        raise ValueError(f"lam: expected a scalar screening constant >= 0 1/m, got {lam!r}")
+    src = check_source(source, layout.shape, "cells per coordinate")
+    lv = check_screening(lam)
     if layout.open and layout.dim == 2 and not (lv is not None and float(lv) == 0.0):
         raise ValueError("lam: the free-space Helmholtz solve is implemented in 1d and 3d only (2d needs K0); in 2d "
                          "use lam = 0 or Dirichlet / Neumann far sides")
